@@ -1,0 +1,98 @@
+"""One way to configure every entry point: a typed dataclass, YAML files, and ``key=value`` overrides.
+
+A script declares a dataclass whose defaults are the paper's values, then calls :func:`parse_config`::
+
+    python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=ivi steps=2000 device=cuda
+
+Later ``--config`` files override earlier ones, dotted overrides win over all files. OmegaConf validates
+types and rejects unknown keys, so a typo is an error that names the key, never a silently ignored value.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TypeVar
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+T = TypeVar("T")
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "configs"
+
+
+class ConfigError(ValueError):
+    """A config file or override that does not fit the schema."""
+
+
+def _describe(e: OmegaConfBaseException) -> str:
+    key = getattr(e, "full_key", None)
+    msg = str(e).splitlines()[0]
+    return f"config key {key!r}: {msg}" if key else msg
+
+
+def split_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Separate ``--config PATH`` (repeatable) from ``key=value`` overrides."""
+    files: list[str] = []
+    overrides: list[str] = []
+    it = iter(argv)
+    for arg in it:
+        if arg in ("--config", "-c"):
+            try:
+                files.append(next(it))
+            except StopIteration:
+                raise ConfigError("--config needs a path") from None
+        elif arg.startswith("--config="):
+            files.append(arg.split("=", 1)[1])
+        elif "=" in arg and not arg.startswith("-"):
+            overrides.append(arg)
+        else:
+            raise ConfigError(f"unrecognised argument {arg!r}: use --config FILE or key=value")
+    return files, overrides
+
+
+def load_config(schema: type[T], files: Sequence[str | Path] = (), overrides: Sequence[str] = ()) -> T:
+    """Merge ``schema`` defaults, YAML ``files`` and dotted ``overrides`` into a validated dataclass."""
+    cfg = OmegaConf.structured(schema)
+    try:
+        for f in files:
+            path = Path(f)
+            if not path.exists():
+                raise ConfigError(f"config file not found: {path}")
+            cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+        if overrides:
+            cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        obj = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:
+        raise ConfigError(_describe(e)) from e
+    validate = getattr(obj, "validate", None)
+    if callable(validate):
+        validate()
+    return obj  # type: ignore[return-value]
+
+
+def parse_config(schema: type[T], argv: Sequence[str] | None = None) -> T:
+    """Command-line form of :func:`load_config` (``argv`` defaults to ``sys.argv[1:]``)."""
+    import sys
+
+    files, overrides = split_argv(sys.argv[1:] if argv is None else argv)
+    return load_config(schema, files, overrides)
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain, JSON-serialisable dict of a config dataclass (stored in checkpoints and metadata)."""
+    if dataclasses.is_dataclass(cfg):
+        return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)  # type: ignore[return-value]
+    return dict(cfg)
+
+
+def from_dict(schema: type[T], data: dict[str, Any]) -> T:
+    """Rebuild a config dataclass from :func:`to_dict` output, rejecting unknown keys."""
+    try:
+        obj = OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(schema), OmegaConf.create(data)))
+    except OmegaConfBaseException as e:
+        raise ConfigError(_describe(e)) from e
+    return obj  # type: ignore[return-value]

@@ -1,0 +1,1 @@
+"""momo_rl.planning."""

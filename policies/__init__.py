@@ -1,0 +1,1 @@
+"""Controllers and policies: grid planning and PD control for data collection, SAC trackers."""
