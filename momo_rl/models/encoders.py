@@ -1,0 +1,61 @@
+"""The residual MLP encoder ψ of IvI, with optional FiLM modulation of its pre-activations (MoMo)."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+
+class ResidualMLP(nn.Module):
+    """ψ: Linear(d_in→w)+swish, ``n_blocks`` × [x = swish(W2 W1 swish(x) + x)], Linear(w→d_out).
+
+    FiLM (paper eq. film-layer) replaces ``swish(h)`` by ``swish(λ⊙h + β)`` at each modulation site:
+    the input layer and every block output, plus the activation inside each block when ``film_inner``.
+    ``scales``/``shifts`` are sequences of ``num_sites`` tensors broadcastable against the hidden
+    activations, so one call can evaluate B futures under B anchors' preferences ([B, 1, w] against
+    [1, B, w]) without copying the input layer.
+    """
+
+    def __init__(self, in_dim: int, out_dim: int, width: int = 64, n_blocks: int = 5,
+                 film_inner: bool = False, device: torch.device | str | None = None):
+        super().__init__()
+        self.in_dim, self.out_dim, self.width, self.n_blocks = in_dim, out_dim, width, n_blocks
+        self.film_inner = film_inner
+        self.input = nn.Linear(in_dim, width, device=device)
+        self.inner = nn.ModuleList(nn.Linear(width, width, device=device) for _ in range(n_blocks))
+        self.outer = nn.ModuleList(nn.Linear(width, width, device=device) for _ in range(n_blocks))
+        self.output = nn.Linear(width, out_dim, device=device)
+
+    @property
+    def num_sites(self) -> int:
+        return 1 + self.n_blocks * (2 if self.film_inner else 1)
+
+    def forward(self, x: Tensor, scales: Sequence[Tensor] | None = None,
+                shifts: Sequence[Tensor] | None = None) -> Tensor:
+        if x.shape[-1] != self.in_dim:
+            raise ValueError(f"encoder expects inputs [..., {self.in_dim}], got {tuple(x.shape)}")
+        return self.trunk(self.input(x), scales, shifts)
+
+    def trunk(self, h: Tensor, scales: Sequence[Tensor] | None = None,
+              shifts: Sequence[Tensor] | None = None) -> Tensor:
+        """Everything after the (Δ-independent) input layer; ``h`` is the input layer's pre-activation."""
+        film = scales is not None
+        if film and (len(scales) != self.num_sites or shifts is None or len(shifts) != self.num_sites):
+            raise ValueError(f"FiLM needs {self.num_sites} scales and shifts")
+        site = 0
+
+        def act(pre: Tensor) -> Tensor:
+            nonlocal site
+            if film:
+                pre = torch.addcmul(shifts[site], scales[site], pre)
+                site += 1
+            return F.silu(pre)
+
+        x = act(h)
+        for inner, outer in zip(self.inner, self.outer):
+            a = act(x) if (film and self.film_inner) else F.silu(x)
+            x = act(outer(inner(a)) + x)
+        return self.output(x)
