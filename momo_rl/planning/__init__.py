@@ -1,1 +1,31 @@
-"""momo_rl.planning."""
+"""Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`."""
+
+from momo_rl.planning.decoding import SupportEmbeddings, nearest_neighbours
+from momo_rl.planning.gauss_markov import (
+    GaussMarkovFactor,
+    dense_precision,
+    gauss_markov_covariance,
+    gauss_markov_factor,
+    gauss_markov_mean,
+    gauss_markov_samples,
+    gauss_markov_waypoints,
+    information_vector,
+)
+from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_delta, check_positions
+
+__all__ = [
+    "GaussMarkovFactor",
+    "LatentPlanner",
+    "MoMoPlanner",
+    "SupportEmbeddings",
+    "check_delta",
+    "check_positions",
+    "dense_precision",
+    "gauss_markov_covariance",
+    "gauss_markov_factor",
+    "gauss_markov_mean",
+    "gauss_markov_samples",
+    "gauss_markov_waypoints",
+    "information_vector",
+    "nearest_neighbours",
+]

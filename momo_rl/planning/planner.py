@@ -1,0 +1,273 @@
+"""`MoMoPlanner`: start, goal and preference Δ in a TensorDict → decoded waypoints (paper Algorithm 1).
+
+For a query (s_0, s_g, Δ):
+
+* ``plans_by == "gauss_markov"`` (MoMo, IvI, IvI-SA): z_0 = ψ_Δ(s_0), z_g = ψ_Δ(s_g), A_Δ, then the
+  Gauss-Markov posterior mean of z_{1:n} (:func:`gauss_markov_waypoints`).
+* ``plans_by == "interpolation"`` (PCA-SA, VIP-SA): z_k = z_0 + k/(n+1)·(z_g − z_0), as their references do.
+
+Decoding is nearest neighbour among the held-out observations. Which embedding of the held-out set:
+
+* MoMo (``conditioned`` and not state-augmented): ψ_Δ under the *queried* Δ, cached per Δ;
+* SA baselines: each held-out state augmented with *its own* trajectory's Δ (the SA representation's
+  ``encode`` builds [s; Δ] itself), Δ-independent;
+* IvI (not conditioned): ψ(s), Δ-independent; the preference is validated and otherwise ignored.
+
+Queries are batched; queries that share a Δ share one A_Δ factorisation and one support embedding.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from momo_rl.planning.decoding import DEFAULT_CHUNK_ELEMENTS, SupportEmbeddings, nearest_neighbours
+from momo_rl.planning.gauss_markov import gauss_markov_factor, gauss_markov_mean
+
+SA_KINDS = frozenset({"ivi_sa", "pca_sa", "vip_sa"})
+PLANS_BY = ("gauss_markov", "interpolation")
+REPRESENTATION_ATTRIBUTES = ("kind", "obs_dim", "latent_dim", "norm_target", "conditioned", "plans_by")
+
+
+def check_delta(delta: Tensor | float | Sequence[float], name: str = "preference") -> Tensor:
+    """Raise ``ValueError`` naming the first Δ that is NaN or outside [0, 1]; return it as a tensor."""
+    t = torch.as_tensor(delta)
+    if t.numel() == 0:
+        return t
+    tf = t.detach().to("cpu", torch.float64)
+    bad = torch.isnan(tf) | (tf < 0) | (tf > 1)
+    if bool(bad.any()):
+        value = tf[bad].flatten()[0].item()
+        raise ValueError(f"{name} delta must be in [0, 1] (and not NaN), got {value}")
+    return t
+
+
+def check_positions(xy: np.ndarray, grid_map: Any, what: str) -> None:
+    """Raise ``ValueError`` when a position [..., 2] lies off ``grid_map`` or inside an obstacle cell."""
+    h, w = grid_map.occupancy.shape
+    half_w, half_h = w * grid_map.cell_size / 2, h * grid_map.cell_size / 2
+    xy = np.asarray(xy, dtype=np.float64).reshape(-1, 2)
+    off = ~np.isfinite(xy).all(-1) | (np.abs(xy[:, 0]) > half_w) | (np.abs(xy[:, 1]) > half_h)
+    if off.any():
+        i = int(np.argmax(off))
+        raise ValueError(
+            f"{what} {i} at (x, y) = {tuple(xy[i].round(3))} is off the map {grid_map.name!r} "
+            f"(x in [{-half_w}, {half_w}], y in [{-half_h}, {half_h}])"
+        )
+    blocked = ~np.asarray(grid_map.is_free(xy), dtype=bool)
+    if blocked.any():
+        i = int(np.argmax(blocked))
+        raise ValueError(
+            f"{what} {i} at (x, y) = {tuple(xy[i].round(3))} is inside an obstacle of map {grid_map.name!r}"
+        )
+
+
+class LatentPlanner(nn.Module):
+    """The planner as a plain module: ``forward(observation, goal, preference) -> (waypoints, latents)``.
+
+    representation: a ``Representation`` (docs/DESIGN.md). support_obs [M, obs_dim] and support_delta [M]
+    (or [M, 1]): the held-out observations and their trajectories' Δ. ``knn`` > 1 decodes each waypoint
+    to the mean of its ``knn`` nearest held-out observations. ``grid_map``: when given, starts and goals
+    off the map or inside obstacles are rejected.
+    """
+
+    def __init__(
+        self,
+        representation: nn.Module,
+        support_obs: Tensor,
+        support_delta: Tensor,
+        n_waypoints: int = 12,
+        knn: int = 1,
+        grid_map: Any | None = None,
+        cache_size: int = 16,
+        chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+        solve_dtype: torch.dtype = torch.float64,
+        device: torch.device | str | None = None,
+    ) -> None:
+        super().__init__()
+        missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
+        if missing:
+            raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+        if representation.plans_by not in PLANS_BY:
+            raise ValueError(
+                f"representation.plans_by must be one of {PLANS_BY}, got {representation.plans_by!r}"
+            )
+        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 1:
+            raise ValueError(f"n_waypoints must be a positive int, got {n_waypoints!r}")
+        obs_dim = int(representation.obs_dim)
+        support_obs = torch.as_tensor(support_obs)
+        if support_obs.dim() != 2 or support_obs.shape[1] != obs_dim or support_obs.shape[0] == 0:
+            raise ValueError(
+                f"support_obs must have shape [M, {obs_dim}] (M > 0) to match the representation, "
+                f"got {tuple(support_obs.shape)}"
+            )
+        support_delta = torch.as_tensor(support_delta)
+        if support_delta.dim() == 2 and support_delta.shape[1] == 1:
+            support_delta = support_delta.squeeze(1)
+        if support_delta.shape != support_obs.shape[:1]:
+            raise ValueError(
+                f"support_delta must have shape [{support_obs.shape[0]}] or [{support_obs.shape[0]}, 1], "
+                f"got {tuple(support_delta.shape)}"
+            )
+        check_delta(support_delta, "support")
+        if isinstance(knn, bool) or not isinstance(knn, int) or not 1 <= knn <= support_obs.shape[0]:
+            raise ValueError(f"knn must be an int in [1, {support_obs.shape[0]}], got {knn!r}")
+        if device is None:
+            device = next(iter(representation.parameters()), support_obs).device
+        self.representation = representation.to(device)
+        dtype = torch.get_default_dtype() if not support_obs.is_floating_point() else support_obs.dtype
+        self.register_buffer("support_obs", support_obs.to(device, dtype))
+        self.register_buffer("support_delta", support_delta.to(device, dtype))
+        self.n_waypoints = n_waypoints
+        self.knn = knn
+        self.grid_map = grid_map
+        self.chunk_elements = chunk_elements
+        self.solve_dtype = solve_dtype
+        self.cache_size = cache_size
+        self._support = self._make_support()
+
+    # -- which embedding each kind uses ------------------------------------------------------------
+    @property
+    def state_augmented(self) -> bool:
+        return self.representation.kind in SA_KINDS
+
+    @property
+    def decodes_under_query_delta(self) -> bool:
+        """True for MoMo: the held-out set is embedded under the queried Δ."""
+        return bool(self.representation.conditioned) and not self.state_augmented
+
+    def _make_support(self) -> SupportEmbeddings:
+        own_delta = self.support_delta if self.state_augmented else None
+        return SupportEmbeddings(
+            self.representation.encode, self.support_obs, own_delta, cache_size=self.cache_size
+        )
+
+    def _apply(self, fn: Any, recurse: bool = True) -> LatentPlanner:  # .to(device) invalidates the cache
+        super()._apply(fn, recurse)
+        if hasattr(self, "_support"):
+            self._support = self._make_support()
+        return self
+
+    def support_embeddings(self, delta: float | None) -> tuple[Tensor, Tensor]:
+        """(ψ(support) [M, d_z], ‖ψ‖² [M]) used to decode a query at ``delta`` (cached)."""
+        return self._support.get(delta if self.decodes_under_query_delta else None)
+
+    def is_cached(self, delta: float | None) -> bool:
+        return self._support.cached(delta if self.decodes_under_query_delta else None)
+
+    # -- planning ---------------------------------------------------------------------------------
+    def _endpoint_delta(self, delta: Tensor) -> Tensor | None:
+        return delta if self.representation.conditioned else None
+
+    def _latent_plan(self, z0: Tensor, zg: Tensor, delta_value: float) -> Tensor:
+        rep = self.representation
+        n = self.n_waypoints
+        if rep.plans_by == "interpolation":
+            frac = torch.arange(1, n + 1, dtype=z0.dtype, device=z0.device) / (n + 1)
+            return z0.unsqueeze(-2) + frac[:, None] * (zg - z0).unsqueeze(-2)
+        if rep.conditioned:
+            # A 0-d Δ: unambiguous under both the [...] and the [..., 1] conventions.
+            A = rep.transition(torch.tensor(delta_value, dtype=z0.dtype, device=z0.device))
+        else:
+            A = rep.transition(None)
+        if A.dim() == 3 and A.shape[0] == 1:
+            A = A[0]
+        if A.shape != (rep.latent_dim, rep.latent_dim):
+            raise ValueError(
+                f"representation.transition returned shape {tuple(A.shape)}, expected "
+                f"[{rep.latent_dim}, {rep.latent_dim}] for one Δ"
+            )
+        factor = gauss_markov_factor(A.to(self.solve_dtype), n, float(rep.norm_target))
+        return gauss_markov_mean(factor, z0.to(self.solve_dtype), zg.to(self.solve_dtype)).to(z0.dtype)
+
+    def forward(self, observation: Tensor, goal: Tensor, preference: Tensor) -> tuple[Tensor, Tensor]:
+        """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
+        latents [..., n, d_z]."""
+        obs_dim = self.support_obs.shape[1]
+        if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
+            raise ValueError(
+                f"observation and goal must both have shape [..., {obs_dim}], got "
+                f"{tuple(observation.shape)} and {tuple(goal.shape)}"
+            )
+        batch = observation.shape[:-1]
+        preference = torch.as_tensor(preference, device=observation.device)
+        if preference.shape == (*batch, 1):
+            preference = preference.squeeze(-1)
+        if preference.shape != batch:
+            raise ValueError(
+                f"preference must have shape {list(batch)} or {[*batch, 1]} to match the observations, "
+                f"got {list(preference.shape)}"
+            )
+        check_delta(preference)
+        if self.grid_map is not None:
+            check_positions(observation[..., :2].detach().cpu().numpy(), self.grid_map, "start")
+            check_positions(goal[..., :2].detach().cpu().numpy(), self.grid_map, "goal")
+
+        device, dtype = self.support_obs.device, self.support_obs.dtype
+        s0 = observation.reshape(-1, obs_dim).to(device, dtype)
+        sg = goal.reshape(-1, obs_dim).to(device, dtype)
+        pref = preference.reshape(-1).to(device, dtype)
+        n, d = self.n_waypoints, int(self.representation.latent_dim)
+        waypoints = torch.empty((s0.shape[0], n, obs_dim), dtype=dtype, device=device)
+        latents = torch.empty((s0.shape[0], n, d), dtype=dtype, device=device)
+        groups = [pref.unique()] if self.representation.conditioned else [pref[:1]]
+        with torch.no_grad():
+            for value in groups[0].tolist():
+                rows = (pref == value).nonzero().squeeze(1) if self.representation.conditioned else None
+                q0 = s0 if rows is None else s0[rows]
+                qg = sg if rows is None else sg[rows]
+                dq = pref if rows is None else pref[rows]
+                z0 = self.representation.encode(q0, self._endpoint_delta(dq))
+                zg = self.representation.encode(qg, self._endpoint_delta(dq))
+                z = self._latent_plan(z0, zg, value)
+                emb, sqnorm = self.support_embeddings(value)
+                idx, _ = nearest_neighbours(z, emb, self.knn, sqnorm, self.chunk_elements)
+                decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
+                if rows is None:
+                    waypoints, latents = decoded, z
+                else:
+                    waypoints[rows] = decoded
+                    latents[rows] = z
+        return waypoints.reshape(*batch, n, obs_dim), latents.reshape(*batch, n, d)
+
+
+class MoMoPlanner(TensorDictModule):
+    """TensorDict planner: in_keys observation, goal, preference → out_keys waypoints, waypoints_latent.
+
+    ``MoMoPlanner(representation, support_obs, support_delta, n_waypoints=12)`` plans for every
+    representation kind (see the module docstring); keyword arguments are those of :class:`LatentPlanner`.
+    It runs inside TorchRL pipelines like any ``TensorDictModule``, batched over the TensorDict's batch.
+    """
+
+    def __init__(
+        self,
+        representation: nn.Module,
+        support_obs: Tensor,
+        support_delta: Tensor,
+        n_waypoints: int = 12,
+        *,
+        in_keys: Sequence[Any] = ("observation", "goal", "preference"),
+        out_keys: Sequence[Any] = ("waypoints", "waypoints_latent"),
+        **kwargs: Any,
+    ) -> None:
+        core = LatentPlanner(representation, support_obs, support_delta, n_waypoints, **kwargs)
+        super().__init__(core, in_keys=list(in_keys), out_keys=list(out_keys))
+
+    @property
+    def planner(self) -> LatentPlanner:
+        return self.module  # type: ignore[return-value]
+
+    def plan(self, observation: Tensor, goal: Tensor, preference: Tensor | float) -> tuple[Tensor, Tensor]:
+        """Tensor form: (waypoints [..., n, obs_dim], latents [..., n, d_z]); a float Δ applies to all."""
+        pref = torch.as_tensor(preference, dtype=observation.dtype, device=observation.device)
+        if pref.dim() == 0:
+            if math.isnan(float(pref)):
+                check_delta(pref)
+            pref = pref.expand(observation.shape[:-1])
+        return self.planner(observation, goal, pref)
