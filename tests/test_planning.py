@@ -12,8 +12,11 @@ from torch import Tensor, nn
 from momo_rl.planning import (
     MoMoPlanner,
     SupportEmbeddings,
+    SupportIndex,
+    apply_operator,
     dense_precision,
     gauss_markov_covariance,
+    gauss_markov_operator,
     gauss_markov_samples,
     gauss_markov_waypoints,
     information_vector,
@@ -24,9 +27,10 @@ from momo_rl.planning import (
 
 
 def _delta_column(delta: Tensor, batch: torch.Size) -> Tensor:
+    """Δ given as [...], [..., 1] or 0-d (one Δ for all) → [..., 1]."""
     if delta.shape == (*batch, 1):
         return delta
-    return delta.reshape(*batch, 1)
+    return delta.reshape(*delta.shape, 1).expand(*batch, 1)
 
 
 class LinearMoMo(nn.Module):
@@ -182,6 +186,15 @@ def test_one_shared_transition_broadcasts_over_queries() -> None:
     torch.testing.assert_close(mean, dense_mean(A.expand(6, 4, 4), z0, zg, 12, 10.0))
 
 
+@pytest.mark.parametrize("n", [1, 12])
+def test_endpoint_operator_reproduces_the_mean(n: int) -> None:
+    A = torch.randn(3, 4, 4, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    z0, zg = torch.randn(8, 3, 4, dtype=A.dtype), torch.randn(8, 3, 4, dtype=A.dtype)
+    P, Q = gauss_markov_operator(A, n, 10.0)
+    assert P.shape == Q.shape == (3, n, 4, 4)
+    torch.testing.assert_close(apply_operator(P, Q, z0, zg), gauss_markov_waypoints(A, z0, zg, n, 10.0))
+
+
 @pytest.mark.parametrize("n", [1, 6])
 def test_covariance_blocks_match_dense_inverse(n: int) -> None:
     A = torch.randn(2, 3, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(3))
@@ -245,14 +258,36 @@ def test_nearest_neighbours_match_brute_force_with_chunking(k: int) -> None:
         nearest_neighbours(torch.randn(3, 2), support)
 
 
+@pytest.mark.parametrize("k", [1, 4])
+def test_kdtree_and_torch_backends_agree_with_float64_brute_force(k: int) -> None:
+    g = torch.Generator().manual_seed(10 + k)
+    support = 3 * torch.randn(2000, 4, generator=g)
+    latents = 3 * torch.randn(50, 12, 4, generator=g)
+    ref_dist, ref_idx = (torch.cdist(latents.reshape(-1, 4).double(), support.double()) ** 2).topk(
+        k, largest=False
+    )
+    for backend in ("torch", "kdtree"):
+        index = SupportIndex(support, backend=backend)
+        idx, dist = index.query(latents, k)
+        assert idx.shape == (50, 12, k) and dist.shape == (50, 12, k)
+        assert torch.equal(idx.reshape(-1, k), ref_idx), backend
+        torch.testing.assert_close(dist.reshape(-1, k).double(), ref_dist, rtol=1e-4, atol=1e-4)
+    assert SupportIndex(support).backend == "kdtree"  # auto on CPU, d_z = 4
+    assert SupportIndex(torch.randn(100, 12)).backend == "torch"
+    with pytest.raises(ValueError, match="NaN or inf"):
+        SupportIndex(torch.full((3, 4), float("nan")))
+    with pytest.raises(ValueError, match="backend"):
+        SupportIndex(support, backend="faiss")
+
+
 def test_support_embeddings_are_cached_per_delta_with_lru_eviction() -> None:
     rep = LinearMoMo()
     obs, _ = make_support(200)
     cache = SupportEmbeddings(rep.encode, obs, cache_size=2, batch_size=64)
-    emb, sqnorm = cache.get(0.3)
+    index = cache.get(0.3)
     assert rep.encode_calls == 4  # 200 rows in chunks of 64
-    torch.testing.assert_close(emb, rep.encode(obs, torch.full((200,), 0.3)).detach())
-    torch.testing.assert_close(sqnorm, emb.square().sum(-1))
+    torch.testing.assert_close(index.embeddings, rep.encode(obs, torch.full((200,), 0.3)).detach())
+    torch.testing.assert_close(index.sqnorm, index.embeddings.square().sum(-1))
     calls = rep.encode_calls
     cache.get(torch.tensor(0.3).item())  # float32 0.3 and Python 0.3 share one entry
     assert rep.encode_calls == calls

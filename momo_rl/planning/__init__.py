@@ -1,12 +1,14 @@
 """Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`."""
 
-from momo_rl.planning.decoding import SupportEmbeddings, nearest_neighbours
+from momo_rl.planning.decoding import SupportEmbeddings, SupportIndex, nearest_neighbours
 from momo_rl.planning.gauss_markov import (
     GaussMarkovFactor,
+    apply_operator,
     dense_precision,
     gauss_markov_covariance,
     gauss_markov_factor,
     gauss_markov_mean,
+    gauss_markov_operator,
     gauss_markov_samples,
     gauss_markov_waypoints,
     information_vector,
@@ -18,12 +20,15 @@ __all__ = [
     "LatentPlanner",
     "MoMoPlanner",
     "SupportEmbeddings",
+    "SupportIndex",
     "check_delta",
     "check_positions",
     "dense_precision",
     "gauss_markov_covariance",
     "gauss_markov_factor",
     "gauss_markov_mean",
+    "gauss_markov_operator",
+    "apply_operator",
     "gauss_markov_samples",
     "gauss_markov_waypoints",
     "information_vector",

@@ -4,6 +4,11 @@ IvI and MoMo decode each latent waypoint to the held-out observation whose embed
 squared Euclidean distance. For MoMo the support must be embedded under the *queried* Δ (ψ_Δ deforms
 with Δ), so embeddings are computed on demand and cached per Δ value; the state-augmented baselines
 embed each held-out state with its own trajectory's Δ ([s; Δ_own]), which is Δ-independent and computed once.
+
+Two exact search backends: a chunked brute force in torch (any device, any d_z), and a KD-tree
+(scipy) for low-dimensional latents on the CPU, where brute force is memory-bound: 12,000 latent
+waypoints against 50,000 held-out states is a 600M-entry distance matrix (≈ 2 s on 2 cores) against
+≈ 40 ms for building and querying a tree. ``backend="auto"`` picks the tree on CPU for d_z ≤ 8.
 """
 
 from __future__ import annotations
@@ -11,13 +16,18 @@ from __future__ import annotations
 import math
 from collections import OrderedDict
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 import torch
+from scipy.spatial import cKDTree
 from torch import Tensor
 
 # Elements of one [queries, support] distance block; 2**24 float32 = 64 MiB.
 DEFAULT_CHUNK_ELEMENTS = 2**24
+KDTREE_MAX_DIM = 8
+Backend = Literal["auto", "torch", "kdtree"]
+BACKENDS = ("auto", "torch", "kdtree")
 
 
 def nearest_neighbours(
@@ -61,13 +71,60 @@ def nearest_neighbours(
     return torch.cat(indices).reshape(shape), torch.cat(distances).reshape(shape)
 
 
+class SupportIndex:
+    """Exact nearest-neighbour search over one set of support embeddings [M, d_z]."""
+
+    def __init__(
+        self, embeddings: Tensor, backend: Backend = "auto", chunk_elements: int = DEFAULT_CHUNK_ELEMENTS
+    ) -> None:
+        if backend not in BACKENDS:
+            raise ValueError(f"decoding backend must be one of {BACKENDS}, got {backend!r}")
+        if embeddings.dim() != 2 or embeddings.shape[0] == 0:
+            raise ValueError(
+                f"support embeddings must have shape [M, d] with M > 0, got {tuple(embeddings.shape)}"
+            )
+        if not bool(torch.isfinite(embeddings).all()):
+            raise ValueError("support embeddings contain NaN or inf: the representation is broken at this Δ")
+        if backend == "auto":
+            low_dim = embeddings.shape[1] <= KDTREE_MAX_DIM
+            backend = "kdtree" if embeddings.device.type == "cpu" and low_dim else "torch"
+        self.embeddings = embeddings
+        self.backend = backend
+        self.chunk_elements = chunk_elements
+        self.sqnorm = embeddings.square().sum(-1)
+        self._tree: cKDTree | None = None
+
+    def __len__(self) -> int:
+        return self.embeddings.shape[0]
+
+    def query(self, latents: Tensor, k: int = 1) -> tuple[Tensor, Tensor]:
+        """Indices [..., k] and squared distances [..., k] of the k nearest support rows, nearest first."""
+        if self.backend == "torch":
+            return nearest_neighbours(latents, self.embeddings, k, self.sqnorm, self.chunk_elements)
+        d = self.embeddings.shape[1]
+        if latents.dim() < 1 or latents.shape[-1] != d:
+            raise ValueError(
+                f"queries must have shape [..., {d}] to match the support, got {tuple(latents.shape)}"
+            )
+        if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= len(self):
+            raise ValueError(f"k must be an int in [1, {len(self)}] (the support size), got {k!r}")
+        if self._tree is None:
+            self._tree = cKDTree(self.embeddings.detach().cpu().double().numpy(), balanced_tree=False)
+        flat = latents.detach().reshape(-1, d).cpu().double().numpy()
+        dist, idx = self._tree.query(flat, k=k)
+        shape = (*latents.shape[:-1], k)
+        idx_t = torch.as_tensor(np.asarray(idx, dtype=np.int64).reshape(shape), device=latents.device)
+        dist_t = torch.as_tensor(np.square(dist).reshape(shape), dtype=latents.dtype, device=latents.device)
+        return idx_t, dist_t
+
+
 class SupportEmbeddings:
     """The held-out set's embeddings, computed on demand and cached per Δ (LRU, ``cache_size`` entries).
 
-    ``get(Δ)`` embeds the support under the queried Δ: ``embed(support_obs, full(Δ) [M])`` (MoMo).
+    ``get(Δ)`` embeds the support under the queried Δ: ``embed(support_obs, Δ as a 0-d tensor)`` (MoMo).
     ``get(None)`` is the Δ-independent embedding: ``embed(support_obs, support_delta)`` when the support's
     own Δ are given (state-augmented baselines: [s; Δ_own]), else ``embed(support_obs, None)`` (IvI).
-    Embedding runs under ``torch.no_grad`` in ``batch_size`` chunks.
+    Embedding runs under ``torch.no_grad`` in ``batch_size`` chunks; each entry is a :class:`SupportIndex`.
     """
 
     def __init__(
@@ -77,6 +134,8 @@ class SupportEmbeddings:
         support_delta: Tensor | None = None,
         cache_size: int = 16,
         batch_size: int = 65536,
+        backend: Backend = "auto",
+        chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
     ) -> None:
         if support_obs.dim() != 2 or support_obs.shape[0] == 0:
             raise ValueError(
@@ -88,12 +147,16 @@ class SupportEmbeddings:
             )
         if cache_size < 1:
             raise ValueError(f"cache_size must be >= 1, got {cache_size}")
+        if backend not in BACKENDS:
+            raise ValueError(f"decoding backend must be one of {BACKENDS}, got {backend!r}")
+        self.backend: Backend = backend
+        self.chunk_elements = chunk_elements
         self.embed = embed
         self.support_obs = support_obs
         self.support_delta = support_delta
         self.cache_size = cache_size
         self.batch_size = batch_size
-        self._cache: OrderedDict[float | None, tuple[Tensor, Tensor]] = OrderedDict()
+        self._cache: OrderedDict[float | None, SupportIndex] = OrderedDict()
 
     def __len__(self) -> int:
         return self.support_obs.shape[0]
@@ -104,8 +167,8 @@ class SupportEmbeddings:
     def cached(self, delta: float | None) -> bool:
         return _key(delta) in self._cache
 
-    def get(self, delta: float | None) -> tuple[Tensor, Tensor]:
-        """(embeddings [M, d_z], squared norms [M]) of the support under ``delta`` (None: Δ-independent)."""
+    def get(self, delta: float | None) -> SupportIndex:
+        """The search index over the support's embeddings under ``delta`` (None: Δ-independent)."""
         key = _key(delta)
         hit = self._cache.get(key)
         if hit is not None:
@@ -116,14 +179,15 @@ class SupportEmbeddings:
             for start in range(0, len(self), self.batch_size):
                 obs = self.support_obs[start : start + self.batch_size]
                 if key is not None:
-                    delta = torch.full((obs.shape[0],), key, dtype=obs.dtype, device=obs.device)
+                    # One 0-d Δ for the whole chunk: lets a representation compute its Δ-conditioning once.
+                    delta = torch.tensor(key, dtype=obs.dtype, device=obs.device)
                 elif self.support_delta is not None:
                     delta = self.support_delta[start : start + self.batch_size]
                 else:
                     delta = None
                 chunks.append(self.embed(obs, delta))
             emb = torch.cat(chunks)
-        entry = (emb, emb.square().sum(-1))
+        entry = SupportIndex(emb, self.backend, self.chunk_elements)
         self._cache[key] = entry
         if len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)

@@ -108,29 +108,53 @@ def information_vector(A: Tensor, z0: Tensor, zg: Tensor, n: int) -> Tensor:
 
 
 def _forward_solve(factor: GaussMarkovFactor, b: Tensor) -> Tensor:
-    """Solve L y = b for b [..., n, d]."""
-    n = factor.n
-    ys = [torch.linalg.solve_triangular(factor.diag[..., 0, :, :], b[..., 0, :, None], upper=False)]
-    for k in range(1, n):
-        rhs = b[..., k, :, None] - factor.sub[..., k - 1, :, :] @ ys[-1]
+    """Solve L y = b for b [..., n, d, r] (r right-hand sides per block)."""
+    ys = [torch.linalg.solve_triangular(factor.diag[..., 0, :, :], b[..., 0, :, :], upper=False)]
+    for k in range(1, factor.n):
+        rhs = b[..., k, :, :] - factor.sub[..., k - 1, :, :] @ ys[-1]
         ys.append(torch.linalg.solve_triangular(factor.diag[..., k, :, :], rhs, upper=False))
-    return torch.cat(ys, dim=-1).mT
+    return torch.stack(ys, dim=-3)
 
 
 def _backward_solve(factor: GaussMarkovFactor, y: Tensor) -> Tensor:
-    """Solve Lᵀ x = y for y [..., n, d]."""
+    """Solve Lᵀ x = y for y [..., n, d, r]."""
     n = factor.n
-    xs = [torch.linalg.solve_triangular(factor.diag[..., n - 1, :, :].mT, y[..., n - 1, :, None], upper=True)]
+    xs = [torch.linalg.solve_triangular(factor.diag[..., n - 1, :, :].mT, y[..., n - 1, :, :], upper=True)]
     for k in range(n - 2, -1, -1):
-        rhs = y[..., k, :, None] - factor.sub[..., k, :, :].mT @ xs[-1]
+        rhs = y[..., k, :, :] - factor.sub[..., k, :, :].mT @ xs[-1]
         xs.append(torch.linalg.solve_triangular(factor.diag[..., k, :, :].mT, rhs, upper=True))
-    return torch.cat(xs[::-1], dim=-1).mT
+    return torch.stack(xs[::-1], dim=-3)
+
+
+def _solve(factor: GaussMarkovFactor, b: Tensor) -> Tensor:
+    """Λ⁻¹ b for b [..., n, d, r]."""
+    return _backward_solve(factor, _forward_solve(factor, b))
 
 
 def gauss_markov_mean(factor: GaussMarkovFactor, z0: Tensor, zg: Tensor) -> Tensor:
     """Posterior mean Λ⁻¹ η [..., n, d] from a precomputed factor (reuse it across endpoints of one A)."""
     eta = information_vector(factor.A, z0, zg, factor.n)
-    return _backward_solve(factor, _forward_solve(factor, eta))
+    return _solve(factor, eta.unsqueeze(-1)).squeeze(-1)
+
+
+def gauss_markov_operator(A: Tensor, n: int, c: float) -> tuple[Tensor, Tensor]:
+    """The posterior mean as a linear map of the endpoints: mean_k = P_k z0 + Q_k zg.
+
+    Returns P, Q [..., n, d, d] (P = Λ⁻¹ E_1 A, Q = Λ⁻¹ E_n Aᵀ, E_k the k-th block column of the identity).
+    A planner caches them per Δ, so planning a query at a seen Δ is two small matmuls.
+    """
+    factor = gauss_markov_factor(A, n, c)
+    d = A.shape[-1]
+    rhs = torch.zeros((*A.shape[:-2], n, d, 2 * d), dtype=A.dtype, device=A.device)
+    rhs[..., 0, :, :d] = A
+    rhs[..., n - 1, :, d:] = A.mT
+    sol = _solve(factor, rhs)
+    return sol[..., :d], sol[..., d:]
+
+
+def apply_operator(P: Tensor, Q: Tensor, z0: Tensor, zg: Tensor) -> Tensor:
+    """mean [..., n, d] = P z0 + Q zg for P, Q [..., n, d, d] and z0, zg [..., d] (batch dims broadcast)."""
+    return (P @ z0.unsqueeze(-2).unsqueeze(-1) + Q @ zg.unsqueeze(-2).unsqueeze(-1)).squeeze(-1)
 
 
 def gauss_markov_waypoints(A: Tensor, z0: Tensor, zg: Tensor, n: int, c: float) -> Tensor:
@@ -191,7 +215,7 @@ def gauss_markov_samples(
     noise = torch.randn(
         (num_samples, *batch, n, A.shape[-1]), generator=generator, dtype=A.dtype, device=A.device
     )
-    return mean + _backward_solve(factor, noise)
+    return mean + _backward_solve(factor, noise.unsqueeze(-1)).squeeze(-1)
 
 
 def dense_precision(A: Tensor, n: int, c: float) -> Tensor:

@@ -19,6 +19,7 @@ Queries are batched; queries that share a Δ share one A_Δ factorisation and on
 from __future__ import annotations
 
 import math
+from collections import OrderedDict
 from collections.abc import Sequence
 from typing import Any
 
@@ -27,8 +28,8 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
-from momo_rl.planning.decoding import DEFAULT_CHUNK_ELEMENTS, SupportEmbeddings, nearest_neighbours
-from momo_rl.planning.gauss_markov import gauss_markov_factor, gauss_markov_mean
+from momo_rl.planning.decoding import DEFAULT_CHUNK_ELEMENTS, Backend, SupportEmbeddings, SupportIndex
+from momo_rl.planning.gauss_markov import apply_operator, gauss_markov_operator
 
 SA_KINDS = frozenset({"ivi_sa", "pca_sa", "vip_sa"})
 PLANS_BY = ("gauss_markov", "interpolation")
@@ -74,7 +75,8 @@ class LatentPlanner(nn.Module):
     representation: a ``Representation`` (docs/DESIGN.md). support_obs [M, obs_dim] and support_delta [M]
     (or [M, 1]): the held-out observations and their trajectories' Δ. ``knn`` > 1 decodes each waypoint
     to the mean of its ``knn`` nearest held-out observations. ``grid_map``: when given, starts and goals
-    off the map or inside obstacles are rejected.
+    off the map or inside obstacles are rejected. ``backend``: the exact nearest-neighbour search
+    (:class:`~momo_rl.planning.decoding.SupportIndex`).
     """
 
     def __init__(
@@ -87,6 +89,7 @@ class LatentPlanner(nn.Module):
         grid_map: Any | None = None,
         cache_size: int = 16,
         chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+        backend: Backend = "auto",
         solve_dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
     ) -> None:
@@ -128,9 +131,11 @@ class LatentPlanner(nn.Module):
         self.knn = knn
         self.grid_map = grid_map
         self.chunk_elements = chunk_elements
+        self.backend: Backend = backend
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
         self._support = self._make_support()
+        self._operators: OrderedDict[float | None, tuple[Tensor, Tensor]] = OrderedDict()
 
     # -- which embedding each kind uses ------------------------------------------------------------
     @property
@@ -145,46 +150,64 @@ class LatentPlanner(nn.Module):
     def _make_support(self) -> SupportEmbeddings:
         own_delta = self.support_delta if self.state_augmented else None
         return SupportEmbeddings(
-            self.representation.encode, self.support_obs, own_delta, cache_size=self.cache_size
+            self.representation.encode,
+            self.support_obs,
+            own_delta,
+            cache_size=self.cache_size,
+            backend=self.backend,
+            chunk_elements=self.chunk_elements,
         )
 
     def _apply(self, fn: Any, recurse: bool = True) -> LatentPlanner:  # .to(device) invalidates the cache
         super()._apply(fn, recurse)
         if hasattr(self, "_support"):
             self._support = self._make_support()
+            self._operators.clear()
         return self
 
-    def support_embeddings(self, delta: float | None) -> tuple[Tensor, Tensor]:
-        """(ψ(support) [M, d_z], ‖ψ‖² [M]) used to decode a query at ``delta`` (cached)."""
+    def support_index(self, delta: float | None) -> SupportIndex:
+        """The nearest-neighbour index over ψ(support) used to decode a query at ``delta`` (cached)."""
         return self._support.get(delta if self.decodes_under_query_delta else None)
 
     def is_cached(self, delta: float | None) -> bool:
         return self._support.cached(delta if self.decodes_under_query_delta else None)
 
     # -- planning ---------------------------------------------------------------------------------
-    def _endpoint_delta(self, delta: Tensor) -> Tensor | None:
-        return delta if self.representation.conditioned else None
+    def plan_operator(self, delta: float | None) -> tuple[Tensor, Tensor]:
+        """(P, Q) [n, d_z, d_z] with latent waypoints z_k = P_k z_0 + Q_k z_g at this Δ (cached per Δ).
 
-    def _latent_plan(self, z0: Tensor, zg: Tensor, delta_value: float) -> Tensor:
+        Gauss-Markov: the posterior mean's linear map for A_Δ (one factorisation per Δ); interpolation:
+        P_k = (1 − k/(n+1)) I, Q_k = k/(n+1) I.
+        """
         rep = self.representation
-        n = self.n_waypoints
+        key = float(np.float32(delta)) if (rep.conditioned and delta is not None) else None
+        hit = self._operators.get(key)
+        if hit is not None:
+            self._operators.move_to_end(key)
+            return hit
+        n, d = self.n_waypoints, int(rep.latent_dim)
+        device, dtype = self.support_obs.device, self.support_obs.dtype
         if rep.plans_by == "interpolation":
-            frac = torch.arange(1, n + 1, dtype=z0.dtype, device=z0.device) / (n + 1)
-            return z0.unsqueeze(-2) + frac[:, None] * (zg - z0).unsqueeze(-2)
-        if rep.conditioned:
-            # A 0-d Δ: unambiguous under both the [...] and the [..., 1] conventions.
-            A = rep.transition(torch.tensor(delta_value, dtype=z0.dtype, device=z0.device))
+            frac = torch.arange(1, n + 1, dtype=dtype, device=device).reshape(n, 1, 1) / (n + 1)
+            eye = torch.eye(d, dtype=dtype, device=device)
+            ops = ((1 - frac) * eye, frac * eye)
         else:
-            A = rep.transition(None)
-        if A.dim() == 3 and A.shape[0] == 1:
-            A = A[0]
-        if A.shape != (rep.latent_dim, rep.latent_dim):
-            raise ValueError(
-                f"representation.transition returned shape {tuple(A.shape)}, expected "
-                f"[{rep.latent_dim}, {rep.latent_dim}] for one Δ"
-            )
-        factor = gauss_markov_factor(A.to(self.solve_dtype), n, float(rep.norm_target))
-        return gauss_markov_mean(factor, z0.to(self.solve_dtype), zg.to(self.solve_dtype)).to(z0.dtype)
+            with torch.no_grad():
+                # A 0-d Δ: unambiguous under both the [...] and the [..., 1] conventions.
+                A = rep.transition(None if key is None else torch.tensor(key, dtype=dtype, device=device))
+            if A.dim() == 3 and A.shape[0] == 1:
+                A = A[0]
+            if A.shape != (d, d):
+                raise ValueError(
+                    f"representation.transition returned shape {tuple(A.shape)}, expected [{d}, {d}] "
+                    "for one Δ"
+                )
+            P, Q = gauss_markov_operator(A.to(self.solve_dtype), n, float(rep.norm_target))
+            ops = (P.to(dtype), Q.to(dtype))
+        self._operators[key] = ops
+        if len(self._operators) > self.cache_size:
+            self._operators.popitem(last=False)
+        return ops
 
     def forward(self, observation: Tensor, goal: Tensor, preference: Tensor) -> tuple[Tensor, Tensor]:
         """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
@@ -223,11 +246,13 @@ class LatentPlanner(nn.Module):
                 q0 = s0 if rows is None else s0[rows]
                 qg = sg if rows is None else sg[rows]
                 dq = pref if rows is None else pref[rows]
-                z0 = self.representation.encode(q0, self._endpoint_delta(dq))
-                zg = self.representation.encode(qg, self._endpoint_delta(dq))
-                z = self._latent_plan(z0, zg, value)
-                emb, sqnorm = self.support_embeddings(value)
-                idx, _ = nearest_neighbours(z, emb, self.knn, sqnorm, self.chunk_elements)
+                ends = self.representation.encode(
+                    torch.cat([q0, qg]), None if not self.representation.conditioned else torch.cat([dq, dq])
+                )
+                z0, zg = ends.split(q0.shape[0])
+                P, Q = self.plan_operator(value)
+                z = apply_operator(P, Q, z0, zg)
+                idx, _ = self.support_index(value).query(z, self.knn)
                 decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
                 if rows is None:
                     waypoints, latents = decoded, z
