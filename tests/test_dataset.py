@@ -6,7 +6,7 @@ import json
 
 import pytest
 import torch
-from tensordict import MemoryMappedTensor
+from tensordict import TensorDict
 
 from momo_rl.data import dataset as dataset_module
 from momo_rl.data.cvar import cvar
@@ -38,7 +38,6 @@ def test_round_trip_labels_and_split(source, written):
     assert 3 <= held.num_trajectories <= 9  # ≈ 10 % of 60, per risk level
     assert set(held.traj["risk_level"].tolist()) == {0.0, 1.0, 2.0}  # stratified: every level is held out
     for ds in (train, held):
-        assert isinstance(ds.td["observation"], MemoryMappedTensor)  # zero-copy memmap on CPU
         assert ds.td["delta"].shape == (len(ds), 1) and ds.td["episode"].dtype == torch.int64
         for e in range(ds.num_trajectories):
             start, length = int(ds.traj["start"][e]), int(ds.traj["length"][e])
@@ -208,6 +207,18 @@ def test_wrong_format_version_and_bad_split(copy_of):
         load_dataset(copy_of)
     with pytest.raises(ValueError, match="split"):
         load_dataset(copy_of, "test")
+
+
+def test_loaded_tables_are_copy_on_write_and_torchrl_readable(copy_of):
+    ds = load_dataset(copy_of)
+    original = ds.td["observation"][0].clone()
+    ds.td["observation"][0] += 1000.0  # e.g. a careless in-place normalisation
+    ds.traj["delta"].zero_()
+    again = load_dataset(copy_of)  # the hash check passes: nothing reached the files
+    assert torch.equal(again.td["observation"][0], original)
+    assert ds.td.device == torch.device("cpu")
+    steps = TensorDict.load_memmap(copy_of / "train" / "steps")  # plain td.memmap folders
+    assert (steps == again.td).all()
 
 
 def test_to_device_copies(written):

@@ -327,20 +327,29 @@ def _check_files(split_dir: Path, files: dict[str, dict[str, Any]], verify: bool
             raise DatasetError(f"dataset file {file} is corrupted: its content hash does not match meta.json")
 
 
-def _load_table(directory: Path, files: dict[str, dict[str, Any]], part: str) -> TensorDictBase:
-    try:
-        td = TensorDict.load_memmap(directory / part)
-    except Exception as e:  # tensordict raises several types for a damaged folder
-        raise DatasetError(f"cannot load the memory-mapped table {directory / part}: {e}") from e
-    found = {f"{part}/{_key_file(k)}": t for k, t in td.items(include_nested=True, leaves_only=True)}
-    expected = {rel: entry for rel, entry in files.items() if rel.startswith(f"{part}/")}
-    if set(found) != set(expected):
-        raise DatasetError(f"{directory / part}: arrays {sorted(found)} differ from meta.json's")
-    for rel, t in found.items():
-        entry = expected[rel]
-        if list(t.shape) != entry["shape"] or str(t.dtype).removeprefix("torch.") != entry["dtype"]:
-            raise DatasetError(f"dataset file {directory / rel}: {t.dtype} {tuple(t.shape)} does not match "
-                               f"meta.json ({entry['dtype']} {entry['shape']})")
+def _load_table(directory: Path, files: dict[str, dict[str, Any]], part: str) -> TensorDict:
+    """Map every array file of ``directory/part`` privately (copy-on-write): zero copy, lazily paged in, and
+    an in-place edit of a loaded tensor never reaches the file on disk."""
+    entries = {rel: entry for rel, entry in files.items() if rel.startswith(f"{part}/")}
+    if not entries:
+        raise DatasetError(f"meta.json lists no arrays under {directory / part}")
+    leaves: dict[tuple[str, ...], Tensor] = {}
+    for rel, entry in sorted(entries.items()):
+        dtype = getattr(torch, entry["dtype"], None)
+        if not isinstance(dtype, torch.dtype):
+            raise DatasetError(f"meta.json gives {directory / rel} an unknown dtype {entry['dtype']!r}")
+        shape = torch.Size(entry["shape"])
+        if shape.numel() * dtype.itemsize != entry["nbytes"]:
+            raise DatasetError(f"meta.json is inconsistent for {directory / rel}: shape, dtype, size differ")
+        key = tuple(rel.removeprefix(f"{part}/").removesuffix(".memmap").split("/"))
+        leaves[key] = torch.from_file(str(directory / rel), shared=False, size=shape.numel(), dtype=dtype)
+        leaves[key] = leaves[key].reshape(shape)
+    batch = {t.shape[0] for t in leaves.values()}
+    if len(batch) != 1:
+        raise DatasetError(f"{directory / part}: arrays disagree on their first dimension {sorted(batch)}")
+    td = TensorDict(batch_size=[batch.pop()], device="cpu")
+    for key, t in leaves.items():
+        td.set(key, t)
     return td
 
 
@@ -349,9 +358,12 @@ def load_dataset(
 ) -> OfflineDataset:
     """Open one split of a dataset written by :func:`write_dataset`.
 
-    On CPU the tables stay memory-mapped (zero copy); another device gets a copy. File sizes, shapes and
-    dtypes are always checked against meta.json; ``verify`` also re-hashes every array file (about a second
-    per GB) and checks that Δ lies in [0, 1]. Problems raise :class:`DatasetError` naming the file.
+    On CPU the tables are memory-mapped copy-on-write (zero copy; writing into them never changes the
+    files); another device gets a copy. The folders are also plain ``td.memmap`` dumps, so
+    ``TensorDict.load_memmap(path / split / "steps")`` opens them the TorchRL way (writable). File sizes,
+    shapes and dtypes are always checked against meta.json; ``verify`` also re-hashes every array file
+    (about a second per GB) and checks that Δ lies in [0, 1]. Problems raise :class:`DatasetError`
+    naming the file.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
