@@ -182,9 +182,8 @@ def _pair_table(dataset: OfflineDataset | TensorDictBase, keys: tuple[str, ...],
     missing = [k for k in keys if k not in td.keys()]
     if missing:
         raise ValueError(f"the dataset lacks the keys {missing} needed for pairs")
-    td = td.select(*keys)
-    # A CPU dataset stays memory-mapped (zero copy); another device gets a copy.
-    return td if device == torch.device("cpu") else td.to(device)
+    # On its own device (a loaded CPU dataset: still the zero-copy maps) or copied to ``device``.
+    return td.select(*keys).to(device)
 
 
 def _trajectories(dataset: OfflineDataset) -> tuple[Tensor, Tensor]:
@@ -316,3 +315,13 @@ def sampler_throughput(
             batch["anchor"].sum().item()  # wait for the queued kernels
         result[name] = n_batches * batch_size / (time.perf_counter() - start)
     return result
+
+
+if __name__ == "__main__":  # python -m momo_rl.data.sampler [DATASET_DIR]: pairs/s at B = 256, as JSON
+    import json
+    import sys
+
+    from momo_rl.data.dataset import load_dataset
+
+    source = load_dataset(sys.argv[1], verify=False) if len(sys.argv) > 1 else None
+    print(json.dumps(sampler_throughput(source), indent=2))
