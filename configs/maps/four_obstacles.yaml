@@ -1,35 +1,28 @@
-# Four rectangular obstacles of different sizes in a 12 m x 12 m arena (cell 0.5 m).
-# Asymmetric on purpose (NOTES §8): the two central gaps (column 11 between the top blocks, row 11 between
-# the right blocks) are one cell wide, so the direct route hugs obstacles, while the corridors along the
-# border and between the left blocks are 3-6 cells wide and give detours with clearance.
+# Four rectangular obstacles of different sizes in a 8 m x 8 m arena (cell 0.5 m).
+# Asymmetric on purpose (NOTES §8): the gap between the two top blocks and the gap between the two right
+# blocks are one cell wide, so direct routes squeeze past obstacles, while the corridors between the left
+# blocks, between the bottom blocks and along parts of the border are 3-4 cells wide and give longer
+# detours with clearance.
 name: four_obstacles
 cell_size: 0.5
-theta: 1.0
+theta: 0.75
 cost: proximity
 grid:
-  - "##########################"
-  - "#........................#"
-  - "#........................#"
-  - "#...........#######......#"
-  - "#...#######.#######......#"
-  - "#...#######.#######......#"
-  - "#...#######.#######......#"
-  - "#...#######.#######......#"
-  - "#...#######.#######......#"
-  - "#...#######.#######......#"
-  - "#...........#######......#"
-  - "#........................#"
-  - "#............########....#"
-  - "#............########....#"
-  - "#..#######...########....#"
-  - "#..#######...########....#"
-  - "#..#######...########....#"
-  - "#..#######...########....#"
-  - "#..#######...########....#"
-  - "#..#######...............#"
-  - "#..#######...............#"
-  - "#........................#"
-  - "#........................#"
-  - "#........................#"
-  - "#........................#"
-  - "##########################"
+  - "##################"
+  - "#................#"
+  - "#................#"
+  - "#........####....#"
+  - "#..#####.####....#"
+  - "#..#####.####....#"
+  - "#..#####.####....#"
+  - "#..#####.####....#"
+  - "#................#"
+  - "#.........####...#"
+  - "#.........####...#"
+  - "#..####...####...#"
+  - "#..####...####...#"
+  - "#..####...####...#"
+  - "#..####..........#"
+  - "#................#"
+  - "#................#"
+  - "##################"

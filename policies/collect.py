@@ -1,0 +1,265 @@
+"""Batched data collection: K Point agents in one MuJoCo model follow risk-weighted grid plans.
+
+Each trajectory draws a start and a goal (random positions in two free cells at least
+``min_cell_distance`` BFS hops apart) and a risk level (balanced: trajectory i gets level i mod L),
+plans a cell path with :class:`~policies.grid_planner.GridPlanner` under that level's w_Δ, and tracks it
+with the stochastic PD controller. It ends on reaching the goal (within ``goal_radius``) or at
+``max_steps`` (such truncated trajectories are dropped unless ``keep_truncated``). An agent that finishes
+is restarted at once on a new trajectory, so every physics step advances K trajectories.
+
+Output (the DESIGN layout): a flat TensorDict [N] with ``observation``, ``action``,
+``("next", "observation")``, ``("next", "cost")`` [N, 1], ``("next", "done")`` [N, 1] and ``episode`` [N]
+(0..E−1, trajectories contiguous and in time order), and ``risk_level`` [E] (index into the weights).
+The result is a deterministic function of (map, config, seed, workers).
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import torch
+from tensordict import TensorDict
+
+from momo_rl.envs.costs import obstacle_distance, risk_cost
+from momo_rl.envs.maps import GridMap, load_map
+from momo_rl.envs.point import AGENT_RADIUS, point_model
+from policies.grid_planner import GridPlanner
+from policies.pd import PDConfig, WaypointFollower
+
+
+@dataclass
+class CollectConfig:
+    risk_weights: list[float] = field(default_factory=lambda: [0.0, 2.0, 6.0])
+    n_trajectories: int = 1000
+    n_agents: int = 256  # agents simulated together in one MuJoCo model
+    max_steps: int = 1000
+    goal_radius: float = 0.25  # metres
+    min_cell_distance: int = 4  # BFS hops between start and goal cells
+    # Starts and goals lie in cells whose centre costs at most this (1.0: anywhere). Starting beside a
+    # wall would put the same high-cost steps in every risk level's CVaR tail, hiding the route's risk.
+    task_max_risk: float = 1.0
+    keep_truncated: bool = False
+    gamma: float = 0.99  # Q-iteration discount
+    pd: PDConfig = field(default_factory=PDConfig)
+
+    def validate(self) -> None:
+        if not self.risk_weights:
+            raise ValueError("risk_weights must list at least one weight")
+        if any(not np.isfinite(w) or w < 0 for w in self.risk_weights):
+            raise ValueError(f"risk weights must be finite and >= 0, got {self.risk_weights}")
+        if self.n_trajectories < 1 or self.n_agents < 1 or self.max_steps < 1:
+            raise ValueError("n_trajectories, n_agents and max_steps must be >= 1")
+        if self.goal_radius <= 0 or self.min_cell_distance < 1:
+            raise ValueError("goal_radius must be > 0 and min_cell_distance >= 1")
+        if not 0 <= self.task_max_risk <= 1:
+            raise ValueError(f"task_max_risk must be in [0, 1], got {self.task_max_risk}")
+        self.pd.validate()
+
+
+@dataclass
+class CollectStats:
+    steps: int = 0  # physics steps of the batch
+    transitions: int = 0  # kept transitions
+    trajectories: int = 0  # kept trajectories
+    truncated: int = 0  # trajectories that hit max_steps
+
+
+def _draw_tasks(planner: GridPlanner, n: int, min_hops: int, max_risk: float, rng: np.random.Generator):
+    """Start and goal positions [n, 2]: uniform in free cells with δ(centre) ≤ ``max_risk``, jittered
+    inside the cell, ≥ ``min_hops`` BFS hops apart."""
+    g = planner.graph
+    allowed = np.flatnonzero(g.risk <= max_risk)
+    d = g.distance[np.ix_(allowed, allowed)]
+    if not np.any(np.isfinite(d) & (d >= min_hops)):
+        raise ValueError(
+            f"map {planner.grid_map.name!r}: no two free cells with cost <= {max_risk} are "
+            f"{min_hops} or more hops apart; lower min_cell_distance or raise task_max_risk"
+        )
+    cell_size = planner.grid_map.cell_size
+    half = max(cell_size / 2 - AGENT_RADIUS, 0.0)
+    centers = planner.grid_map.cell_centers()
+    s_idx = np.empty(n, dtype=np.int64)
+    g_idx = np.empty(n, dtype=np.int64)
+    todo = np.arange(n)
+    while len(todo):
+        s = allowed[rng.integers(len(allowed), size=len(todo))]
+        t = allowed[rng.integers(len(allowed), size=len(todo))]
+        hops = g.distance[s, t]
+        ok = np.isfinite(hops) & (hops >= min_hops)
+        s_idx[todo[ok]], g_idx[todo[ok]] = s[ok], t[ok]
+        todo = todo[~ok]
+    s_rc, g_rc = g.cells[s_idx], g.cells[g_idx]
+    starts = centers[s_rc[:, 0], s_rc[:, 1]] + rng.uniform(-half, half, size=(n, 2))
+    goals = centers[g_rc[:, 0], g_rc[:, 1]] + rng.uniform(-half, half, size=(n, 2))
+    return starts, goals, s_rc, g_rc
+
+
+def _collect_worker(
+    grid_map: GridMap, cfg: CollectConfig, first_episode: int, n_episodes: int, seed: int, progress=None
+) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
+    rng = np.random.default_rng(seed)
+    planner = GridPlanner(grid_map, cfg.risk_weights, gamma=cfg.gamma)
+    n_levels = len(cfg.risk_weights)
+    k_agents = min(cfg.n_agents, n_episodes)
+    model = point_model(grid_map, k_agents)
+    data = mujoco.MjData(model)
+    follower = WaypointFollower(k_agents, grid_map.cell_size, cfg.pd, rng=rng)
+    centers = grid_map.cell_centers()
+
+    episode_of_agent = -np.ones(k_agents, dtype=np.int64)
+    step_of_agent = np.zeros(k_agents, dtype=np.int64)
+    goal_of_agent = np.zeros((k_agents, 2))
+    next_episode = 0  # local counter
+    levels = (first_episode + np.arange(n_episodes)) % n_levels
+
+    def start(agents: np.ndarray) -> None:
+        nonlocal next_episode
+        agents = agents[: max(0, n_episodes - next_episode)]
+        if len(agents) == 0:
+            return
+        eps = next_episode + np.arange(len(agents))
+        next_episode += len(agents)
+        s, g, s_rc, g_rc = _draw_tasks(planner, len(agents), cfg.min_cell_distance, cfg.task_max_risk, rng)
+        paths = planner.paths(s_rc, g_rc, levels[eps], rng)
+        # Waypoints: the path's cells after the start cell, the last one replaced by the exact goal.
+        wps = [np.concatenate([centers[p[1:-1, 0], p[1:-1, 1]], g[i : i + 1]]) for i, p in enumerate(paths)]
+        follower.assign(agents, wps)
+        qpos = data.qpos.reshape(k_agents, 2)
+        qvel = data.qvel.reshape(k_agents, 2)
+        qpos[agents] = s
+        qvel[agents] = 0.0
+        episode_of_agent[agents] = eps
+        step_of_agent[agents] = 0
+        goal_of_agent[agents] = g
+
+    start(np.arange(k_agents))
+    mujoco.mj_forward(model, data)
+    rec_obs, rec_act, rec_next, rec_ep, rec_done = [], [], [], [], []
+    stats = CollectStats()
+    truncated_eps: list[int] = []
+    while np.any(episode_of_agent >= 0):
+        active = episode_of_agent >= 0
+        pos = data.qpos.reshape(k_agents, 2).copy()
+        vel = data.qvel.reshape(k_agents, 2).copy()
+        action = follower(pos, vel)
+        action[~active] = 0.0
+        data.ctrl[:] = action.reshape(-1)
+        mujoco.mj_step(model, data)
+        stats.steps += 1
+        npos = data.qpos.reshape(k_agents, 2).copy()
+        nvel = data.qvel.reshape(k_agents, 2).copy()
+        step_of_agent += active
+        reached = np.linalg.norm(npos - goal_of_agent, axis=-1) <= cfg.goal_radius
+        timeout = step_of_agent >= cfg.max_steps
+        done = active & (reached | timeout)
+        idx = np.flatnonzero(active)
+        rec_obs.append(np.concatenate([pos, vel], axis=1)[idx].astype(np.float32))
+        rec_act.append(action[idx].astype(np.float32))
+        rec_next.append(np.concatenate([npos, nvel], axis=1)[idx].astype(np.float32))
+        rec_ep.append(episode_of_agent[idx].copy())
+        rec_done.append(done[idx])
+        finished = np.flatnonzero(done)
+        if len(finished):
+            truncated_eps.extend(episode_of_agent[finished[~reached[finished]]].tolist())
+            episode_of_agent[finished] = -1
+            start(finished)
+            if progress is not None:
+                progress(len(finished))
+    episode = np.concatenate(rec_ep)
+    order = np.argsort(episode, kind="stable")  # contiguous trajectories, steps in time order
+    out = {
+        "observation": np.concatenate(rec_obs)[order],
+        "action": np.concatenate(rec_act)[order],
+        "next_observation": np.concatenate(rec_next)[order],
+        "done": np.concatenate(rec_done)[order],
+        "episode": episode[order],
+    }
+    stats.truncated = len(truncated_eps)
+    if truncated_eps and not cfg.keep_truncated:
+        keep = ~np.isin(out["episode"], np.asarray(truncated_eps))
+        out = {k: v[keep] for k, v in out.items()}
+    kept_eps, out["episode"] = np.unique(out["episode"], return_inverse=True)
+    return out, levels[kept_eps], stats
+
+
+def _worker_entry(args):
+    return _collect_worker(*args)
+
+
+def collect(
+    grid_map: GridMap | str,
+    config: CollectConfig,
+    seed: int = 0,
+    workers: int = 1,
+    device: str | torch.device = "cpu",
+    progress=None,
+) -> tuple[TensorDict, torch.Tensor, CollectStats]:
+    """Collect ``config.n_trajectories`` trajectories; returns (transitions [N], risk_level [E], stats).
+
+    ``workers`` > 1 splits the trajectories over processes (each with its own seed derived from ``seed``);
+    ``progress(n)`` is called with the number of trajectories finished (single worker only).
+    """
+    config.validate()
+    grid_map = load_map(grid_map) if isinstance(grid_map, str) else grid_map
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    workers = min(workers, config.n_trajectories)
+    bounds = np.linspace(0, config.n_trajectories, workers + 1).astype(int)
+    jobs = [
+        (
+            grid_map,
+            config,
+            int(bounds[i]),
+            int(bounds[i + 1] - bounds[i]),
+            int(np.random.SeedSequence([seed, i]).generate_state(1)[0]),
+        )
+        for i in range(workers)
+    ]
+    if workers == 1:
+        results = [_collect_worker(*jobs[0], progress=progress)]
+    else:
+        with mp.get_context("fork").Pool(workers) as pool:
+            results = pool.map(_worker_entry, jobs)
+    parts, level_parts, stats = [], [], CollectStats()
+    offset = 0
+    for out, lv, st in results:
+        out["episode"] = out["episode"] + offset
+        offset += len(lv)
+        parts.append(out)
+        level_parts.append(lv)
+        stats.steps += st.steps
+        stats.truncated += st.truncated
+    merged = {k: np.concatenate([p[k] for p in parts]) for k in parts[0]}
+    next_xy = merged["next_observation"][:, :2].astype(np.float64)
+    cost = np.asarray(risk_cost(next_xy, grid_map), dtype=np.float32)
+    n = len(merged["episode"])
+    td = TensorDict(
+        {
+            "observation": torch.from_numpy(merged["observation"]),
+            "action": torch.from_numpy(merged["action"]),
+            "episode": torch.from_numpy(merged["episode"].astype(np.int64)),
+            "next": {
+                "observation": torch.from_numpy(merged["next_observation"]),
+                "cost": torch.from_numpy(cost).unsqueeze(-1),
+                "done": torch.from_numpy(merged["done"]).unsqueeze(-1),
+            },
+        },
+        batch_size=[n],
+        device=device,
+    )
+    risk_level = torch.as_tensor(np.concatenate(level_parts), dtype=torch.int64, device=device)
+    stats.transitions = n
+    stats.trajectories = len(risk_level)
+    return td, risk_level, stats
+
+
+def trajectory_clearance(td: TensorDict, grid_map: GridMap) -> torch.Tensor:
+    """[E] mean obstacle distance d_o over each trajectory's next states."""
+    xy = td["next", "observation"][:, :2].double().cpu().numpy()
+    d = torch.as_tensor(obstacle_distance(xy, grid_map))
+    ep = td["episode"].cpu()
+    n_ep = int(ep.max()) + 1
+    return torch.zeros(n_ep, dtype=d.dtype).index_add_(0, ep, d) / torch.bincount(ep, minlength=n_ep)
