@@ -1,0 +1,510 @@
+"""``evaluate``: open-loop planning metrics and plots for trained representations.
+
+Examples::
+
+    evaluate --checkpoints momo=runs/momo ivi_sa=runs/ivi_sa --ivi runs/ivi \\
+             --dataset data/four_obstacles --delta 0..1 --queries 100 --seed 0 --out results/eval
+    python -m momo_rl.evaluation.cli --checkpoint runs/momo/checkpoints/step_000020000.pt \\
+             --dataset data/four_obstacles --delta 0,0.5,1 --out /tmp/eval --overwrite
+
+A checkpoint is a file or a run directory (its latest ``step_*.pt``). ``--checkpoint PATH`` names the
+method by the representation's kind; ``--checkpoints name=PATH`` names it explicitly; a name given more
+than once is one method with several training seeds (metrics per seed plus their mean and a bootstrap
+over seeds). ``--ivi`` checkpoints are the reference of the waypoint-SSE ratio (and are plotted as "ivi").
+
+``--delta`` takes one value (``0.3``), a list (``0,0.5,1``) or a range: ``0..1`` is 11 values,
+``0..1:21`` 21 values. Queries are a fixed seeded set of held-out trajectories (start τ[0], goal τ[−1]).
+
+Writes, atomically, ``OUT/metrics.json`` (protocol, per-method per-seed metrics, the paper's table),
+``OUT/plans.npz`` (every decoded plan) and the PNG plots. ``--closed-loop`` hands the same context to
+``momo_rl.evaluation.closed_loop.evaluate`` (the tracker work) and stores its result under
+``"closed_loop"``; that module may add its own flags through ``add_arguments(parser)``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import platform
+import re
+import sys
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from momo_rl.io import ExistsError, atomic_directory, atomic_write_json
+
+DEFAULT_RANGE_POINTS = 11
+CLOSED_LOOP_MODULE = "momo_rl.evaluation.closed_loop"
+
+
+class EvaluationError(ValueError):
+    """Bad input to ``evaluate``: printed as one clear line, exit status 2."""
+
+
+def parse_deltas(spec: str) -> list[float]:
+    """``"0.3"`` → [0.3]; ``"0,0.5,1"`` → [0, 0.5, 1]; ``"0..1"`` → 11 values; ``"0..1:21"`` → 21 values.
+
+    Values are sorted and de-duplicated; every value must be a number in [0, 1].
+    """
+    spec = spec.strip()
+
+    def number(text: str) -> float:
+        try:
+            v = float(text)
+        except ValueError:
+            raise EvaluationError(f"--delta {spec!r}: {text.strip()!r} is not a number") from None
+        if math.isnan(v) or not 0.0 <= v <= 1.0:
+            raise EvaluationError(f"--delta {spec!r}: preference Δ must lie in [0, 1], got {text.strip()}")
+        return v
+
+    if ".." in spec:
+        lo_text, rest = spec.split("..", 1)
+        hi_text, _, count_text = rest.partition(":")
+        lo, hi = number(lo_text), number(hi_text)
+        count = DEFAULT_RANGE_POINTS
+        if count_text:
+            try:
+                count = int(count_text)
+            except ValueError:
+                raise EvaluationError(
+                    f"--delta {spec!r}: the number of points {count_text!r} is not an int"
+                ) from None
+        if count < 2:
+            raise EvaluationError(f"--delta {spec!r}: a range needs at least 2 points, got {count}")
+        if not lo < hi:
+            raise EvaluationError(f"--delta {spec!r}: a range needs start < end, got {lo} .. {hi}")
+        values = np.linspace(lo, hi, count).tolist()
+    else:
+        parts = [p for p in spec.split(",")]
+        if not spec or any(not p.strip() for p in parts):
+            raise EvaluationError(
+                f"--delta {spec!r}: expected a value, a list like 0,0.5,1 or a range like 0..1"
+            )
+        values = [number(p) for p in parts]
+    return sorted({round(v, 10) for v in values})
+
+
+def parse_named(items: Sequence[str]) -> list[tuple[str, str]]:
+    """``["momo=runs/a", "ivi=runs/b"]`` → [("momo", "runs/a"), ("ivi", "runs/b")]."""
+    out = []
+    for item in items:
+        name, sep, path = item.partition("=")
+        if not sep or not name.strip() or not path.strip():
+            raise EvaluationError(f"--checkpoints expects name=PATH entries, got {item!r}")
+        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name.strip()):
+            raise EvaluationError(f"--checkpoints: method name {name!r} may only use letters, digits, _ . -")
+        out.append((name.strip(), path.strip()))
+    return out
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="evaluate",
+        description="Open-loop planning metrics (ΔC, ρ, R_norm, waypoint SSE) and plots.",
+        epilog=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "--checkpoint",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="a representation checkpoint (file or run dir); named by its kind; repeatable",
+    )
+    p.add_argument(
+        "--checkpoints",
+        nargs="+",
+        action="extend",
+        default=[],
+        metavar="NAME=PATH",
+        help="named checkpoints; a repeated name = several training seeds of one method",
+    )
+    p.add_argument(
+        "--ivi",
+        action="append",
+        default=[],
+        metavar="PATH",
+        help="IvI checkpoint(s): reference of the waypoint-SSE ratio; repeatable (seeds)",
+    )
+    p.add_argument(
+        "--dataset",
+        required=True,
+        metavar="DIR",
+        help="dataset directory; its held-out split is the decoding support and query source",
+    )
+    p.add_argument("--map", default=None, help="map name or YAML path (default: the dataset's metadata)")
+    p.add_argument(
+        "--delta", default="0..1", metavar="SPEC", help="0.3 | 0,0.5,1 | 0..1 | 0..1:21 (default 0..1)"
+    )
+    p.add_argument("--queries", type=int, default=100, help="number of start-goal queries (default 100)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the query set and the bootstrap (default 0)")
+    p.add_argument("--waypoints", type=int, default=12, help="waypoints per plan (default 12, as the paper)")
+    p.add_argument("--knn", type=int, default=1, help="decode each waypoint to the mean of its k nearest")
+    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
+    p.add_argument("--plot-queries", type=int, default=4, help="queries drawn in the plan plots")
+    p.add_argument("--device", default="cpu")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--no-verify", action="store_true", help="skip re-hashing the dataset files")
+    p.add_argument("--out", required=True, metavar="DIR", help="output directory (refused if it exists)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
+    p.add_argument(
+        "--closed-loop",
+        action="store_true",
+        help=f"also run closed-loop rollouts ({CLOSED_LOOP_MODULE}, the tracker work)",
+    )
+    closed_loop = _closed_loop_module()
+    if closed_loop is not None and hasattr(closed_loop, "add_arguments"):
+        closed_loop.add_arguments(p)
+    return p
+
+
+def _closed_loop_module() -> Any | None:
+    try:
+        return importlib.import_module(CLOSED_LOOP_MODULE)
+    except ModuleNotFoundError as e:
+        if e.name == CLOSED_LOOP_MODULE:
+            return None
+        raise
+
+
+# -- loading and checking --------------------------------------------------------------------------------
+
+_ENV_KEYS = ("map", "map_name", "env", "env_id", "env_name")
+
+
+def _find_env_names(tree: Any, prefix: str = "") -> dict[str, str]:
+    """Every string value under a key named map/env/... in a nested config, by dotted key."""
+    found: dict[str, str] = {}
+    if isinstance(tree, dict):
+        for k, v in tree.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, dict):
+                found.update(_find_env_names(v, f"{key}."))
+            elif str(k) in _ENV_KEYS and isinstance(v, str) and v:
+                found[key] = v
+    return found
+
+
+def _normalise_map(name: str) -> str:
+    return Path(name).stem if name.endswith((".yaml", ".yml")) else name
+
+
+def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], source: str) -> dict[str, Any]:
+    """Raise ``EvaluationError`` when a checkpoint was trained on another environment than the dataset's.
+
+    Same training data (content hash) passes. Otherwise the map / env names recorded in the checkpoint
+    (its config or extra) must equal the dataset's; when the checkpoint records none, it is an error
+    too, since nothing shows the two belong together.
+    """
+    train_hash = (dataset_meta.get("content_hash") or {}).get("train")
+    same_data = ckpt.dataset_hash is not None and ckpt.dataset_hash == train_hash
+    recorded = {**_find_env_names(ckpt.config), **_find_env_names(ckpt.extra, "extra.")}
+    info = {"dataset_hash_match": same_data, "recorded_env": recorded}
+    if same_data:
+        return info
+    mismatches = []
+    compared = False
+    for field in ("map", "env"):
+        theirs = dataset_meta.get(field)
+        if not isinstance(theirs, str):
+            continue
+        names = {k: v for k, v in recorded.items() if k.rsplit(".", 1)[-1].startswith(field)}
+        for key, value in names.items():
+            compared = True
+            if _normalise_map(value) != _normalise_map(theirs):
+                mismatches.append(f"{key}={value!r} but the dataset's {field} is {theirs!r}")
+    if mismatches:
+        raise EvaluationError(f"checkpoint {source} does not match the dataset: " + "; ".join(mismatches))
+    if not compared:
+        raise EvaluationError(
+            f"checkpoint {source} was trained on dataset {ckpt.dataset_hash!r}, not this one "
+            f"({train_hash!r}), and records no map/env name to compare with the dataset's "
+            f"{ {k: dataset_meta.get(k) for k in ('map', 'env')} }"
+        )
+    return info
+
+
+def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, Any]]:
+    from momo_rl.checkpoint import CheckpointError, load_checkpoint, load_representation
+
+    try:
+        ckpt = load_checkpoint(path, map_location=device)
+        rep = load_representation(ckpt.path, device=device)
+    except CheckpointError as e:
+        raise EvaluationError(str(e)) from None
+    info = check_checkpoint_matches_dataset(ckpt, dataset.meta, path)
+    obs_dim = dataset.meta.get("obs_dim", dataset.td["observation"].shape[-1])
+    if int(rep.obs_dim) != int(obs_dim):
+        raise EvaluationError(
+            f"checkpoint {path} expects observations of size {rep.obs_dim}, the dataset has {obs_dim}"
+        )
+    scaler_match = ckpt.scaler is None or ckpt.scaler == dataset.meta.get("scaler")
+    info.update({"path": str(ckpt.path), "kind": rep.kind, "step": ckpt.step, "scaler_match": scaler_match})
+    if not scaler_match:
+        print(
+            f"evaluate: warning: {path} was trained with another Δ scaler than the dataset's; Δ means "
+            "something else for it",
+            file=sys.stderr,
+        )
+    return rep, info
+
+
+@dataclass
+class EvaluationContext:
+    """Everything the open-loop run prepared; handed to the closed-loop hook as is."""
+
+    args: argparse.Namespace
+    dataset: Any
+    grid_map: Any
+    queries: Any
+    deltas: list[float]
+    methods: dict[str, list[tuple[str, Any]]]
+    ivi: list[tuple[str, Any]]
+    results: dict[str, list[Any]]
+    out_dir: Path
+    device: str
+
+
+def _validate_args(args: argparse.Namespace) -> None:
+    if not (args.checkpoint or args.checkpoints or args.ivi):
+        raise EvaluationError(
+            "give at least one checkpoint: --checkpoint PATH, --checkpoints NAME=PATH or --ivi PATH"
+        )
+    for name in ("queries", "waypoints", "knn", "bootstrap"):
+        if getattr(args, name) < 1:
+            raise EvaluationError(f"--{name} must be >= 1, got {getattr(args, name)}")
+    if args.plot_queries < 0:
+        raise EvaluationError(f"--plot-queries must be >= 0, got {args.plot_queries}")
+    out = Path(args.out)
+    if out.exists() and not args.overwrite:
+        raise EvaluationError(f"--out {out} already exists; pass --overwrite to replace it")
+    if args.closed_loop and _closed_loop_module() is None:
+        raise EvaluationError(
+            f"--closed-loop needs {CLOSED_LOOP_MODULE} (the tracker work), which is not installed yet"
+        )
+
+
+def run(args: argparse.Namespace) -> dict[str, Any]:
+    """The whole command; raises ``EvaluationError`` (or the loaders' errors) on bad input."""
+    from momo_rl.data.dataset import DatasetError, load_dataset
+    from momo_rl.envs.maps import load_map
+    from momo_rl.evaluation.open_loop import evaluate_open_loop, table
+    from momo_rl.evaluation.queries import sample_queries
+
+    _validate_args(args)
+    deltas = parse_deltas(args.delta)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    device = args.device
+    try:
+        dataset = load_dataset(args.dataset, split="held", verify=not args.no_verify)
+    except (DatasetError, FileNotFoundError) as e:
+        raise EvaluationError(f"--dataset {args.dataset}: {e}") from None
+    map_name = args.map or dataset.meta.get("map")
+    if not map_name:
+        raise EvaluationError(f"dataset {args.dataset} records no 'map' in meta.json; pass --map NAME")
+    try:
+        grid_map = load_map(map_name)
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationError(f"map {map_name!r}: {e}") from None
+    if (
+        args.map
+        and dataset.meta.get("map")
+        and _normalise_map(args.map) != _normalise_map(dataset.meta["map"])
+    ):
+        raise EvaluationError(f"--map {args.map!r} is not the dataset's map {dataset.meta['map']!r}")
+
+    checkpoints = [(None, p) for p in args.checkpoint] + list(parse_named(args.checkpoints))
+    methods: dict[str, list[tuple[str, Any]]] = {}
+    loaded: dict[str, list[dict[str, Any]]] = {}
+    for name, path in checkpoints:
+        rep, info = load_method(path, dataset, device)
+        key = name or str(rep.kind)
+        methods.setdefault(key, []).append((path, rep))
+        loaded.setdefault(key, []).append(info)
+    ivi = []
+    for path in args.ivi:
+        rep, info = load_method(path, dataset, device)
+        if rep.kind != "ivi":
+            raise EvaluationError(f"--ivi {path} holds a {rep.kind!r} representation, not 'ivi'")
+        ivi.append((path, rep))
+        if "ivi" not in methods:
+            loaded.setdefault("ivi", []).append(info)
+
+    queries = sample_queries(
+        dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1, grid_map=grid_map, device=device
+    )
+    report, results = evaluate_open_loop(
+        methods,
+        dataset,
+        grid_map,
+        queries,
+        deltas,
+        n_waypoints=args.waypoints,
+        ivi=ivi,
+        knn=args.knn,
+        n_boot=args.bootstrap,
+        seed=args.seed,
+        device=device,
+    )
+    for name, infos in loaded.items():
+        if name in report:
+            report[name]["loaded"] = infos
+
+    metrics: dict[str, Any] = {
+        "protocol": {
+            "dataset": str(args.dataset),
+            "dataset_hash": {
+                "held": dataset.content_hash,
+                "train": dataset.meta.get("content_hash", {}).get("train"),
+            },
+            "map": grid_map.name,
+            "deltas": deltas,
+            "delta_spec": args.delta,
+            "n_waypoints": args.waypoints,
+            "knn": args.knn,
+            "queries": len(queries),
+            "queries_requested": args.queries,
+            "query_candidates": queries.candidates,
+            "query_trajectories": [int(i) for i in queries.trajectory],
+            "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
+            "seed": args.seed,
+            "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
+            "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
+            "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
+            "support": {"states": len(dataset), "trajectories": dataset.num_trajectories},
+            "sse_reference": [p for p, _ in ivi] or None,
+            "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
+            "machine": f"{platform.node()} {platform.machine()} {platform.processor() or ''}".strip(),
+            "torch": torch.__version__,
+            "device": str(device),
+        },
+        "methods": report,
+        "table": table(report),
+        "closed_loop": None,
+    }
+    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
+        write_outputs(tmp, metrics, results, queries, grid_map, deltas, args.plot_queries)
+        if args.closed_loop:
+            context = EvaluationContext(
+                args, dataset, grid_map, queries, deltas, methods, ivi, results, tmp, device
+            )
+            metrics["closed_loop"] = _closed_loop_module().evaluate(context)
+            atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
+    return metrics
+
+
+def write_outputs(
+    out: Path,
+    metrics: dict[str, Any],
+    results: dict[str, list[Any]],
+    queries: Any,
+    grid_map: Any,
+    deltas: list[float],
+    plot_queries: int,
+) -> None:
+    from momo_rl.evaluation import plots
+
+    atomic_write_json(out / "metrics.json", _jsonable(metrics))
+    arrays = {
+        "deltas": np.asarray(deltas),
+        "query_start": queries.start.cpu().numpy(),
+        "query_goal": queries.goal.cpu().numpy(),
+        "query_delta": queries.delta.cpu().numpy(),
+    }
+    for name, seeds in results.items():
+        for i, r in enumerate(seeds):
+            arrays[f"{name}/seed{i}/plans"] = r.plans
+            arrays[f"{name}/seed{i}/costs"] = r.costs
+            arrays[f"{name}/seed{i}/sse"] = r.sse
+    np.savez_compressed(out / "plans.npz", **arrays)
+
+    k = min(plot_queries, len(queries))
+    starts, goals = queries.start.cpu().numpy(), queries.goal.cpu().numpy()
+    if k > 0:
+        for name, seeds in results.items():
+            plots.plot_plans(
+                out / f"plans_{name}.png",
+                grid_map,
+                seeds[0].plans[:k],
+                starts[:k],
+                goals[:k],
+                deltas,
+                title=f"{plots.method_label(name)} plans on {grid_map.name}",
+            )
+    if len(deltas) >= 2:
+        curves = {}
+        for name, m in metrics["methods"].items():
+            by_delta = m["seeds"][0]["cost_by_delta"].values() if len(m["seeds"]) == 1 else None
+            if by_delta is not None:
+                rows = list(by_delta)
+                curves[name] = {
+                    "deltas": [r["delta"] for r in rows],
+                    "mean": [r["mean"] for r in rows],
+                    "lo": [r["mean_ci"][0] for r in rows],
+                    "hi": [r["mean_ci"][1] for r in rows],
+                }
+            else:  # several seeds: mean over seeds, band = spread of the seed means
+                seed_means = np.array([[r["mean"] for r in s["cost_by_delta"].values()] for s in m["seeds"]])
+                curves[name] = {
+                    "deltas": deltas,
+                    "mean": seed_means.mean(0),
+                    "lo": seed_means.min(0),
+                    "hi": seed_means.max(0),
+                }
+        plots.plot_cost_curves(
+            out / "cost_vs_delta.png",
+            curves,
+            title=f"{grid_map.name}: plan cost vs Δ ({len(queries)} queries)",
+        )
+    ratios = {
+        name: (
+            m["summary"].get("sse_ratio"),
+            m["seeds"][0].get("sse_ratio_ci") if len(m["seeds"]) == 1 else m["summary"].get("sse_ratio_ci"),
+        )
+        for name, m in metrics["methods"].items()
+        if m["summary"].get("sse_ratio") is not None
+    }
+    if ratios:
+        plots.plot_sse_ratio(
+            out / "sse_ratio.png", ratios, title=f"{grid_map.name}: waypoint SSE relative to IvI"
+        )
+
+
+def _jsonable(obj: Any) -> Any:
+    """NaN/inf → None, numpy scalars/arrays → Python, so metrics.json is strict JSON."""
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return _jsonable(obj.tolist())
+    if isinstance(obj, np.generic):
+        return _jsonable(obj.item())
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        metrics = run(args)
+    except (EvaluationError, ExistsError) as e:
+        print(f"evaluate: error: {e}", file=sys.stderr)
+        return 2
+    for name, row in metrics["table"].items():
+        shown = ", ".join(f"{k}={'nan' if v is None else f'{v:.3g}'}" for k, v in row.items())
+        print(f"{name}: {shown}")
+    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

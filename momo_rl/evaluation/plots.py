@@ -1,0 +1,204 @@
+"""PNG figures of the open-loop evaluation: plans on the map, cost vs Δ, waypoint error relative to IvI."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.colors import ListedColormap, Normalize  # noqa: E402
+
+DELTA_CMAP = "plasma"  # Δ = 0 (risk-averse) dark blue → Δ = 1 (risk-tolerant) yellow
+METHOD_COLORS = {
+    "momo": "#d62728",
+    "ivi": "#7f7f7f",
+    "ivi_sa": "#1f77b4",
+    "pca_sa": "#2ca02c",
+    "vip_sa": "#9467bd",
+}
+METHOD_LABELS = {"momo": "MoMo", "ivi": "IvI", "ivi_sa": "IvI-SA", "pca_sa": "PCA-SA", "vip_sa": "VIP-SA"}
+
+
+def method_label(name: str) -> str:
+    return METHOD_LABELS.get(name, name)
+
+
+def _color(name: str, i: int) -> str:
+    return METHOD_COLORS.get(name, f"C{(i + 5) % 10}")
+
+
+def draw_map(ax: Any, grid_map: Any, resolution: int = 240, cost: bool = True) -> None:
+    """The cost field δ (light to dark red) with the obstacles on top (charcoal), in world coordinates."""
+    from momo_rl.envs.costs import risk_cost
+
+    h, w = grid_map.occupancy.shape
+    s = grid_map.cell_size
+    x0, x1, y0, y1 = -w * s / 2, w * s / 2, -h * s / 2, h * s / 2
+    if cost:
+        nx = resolution
+        ny = max(2, int(round(resolution * h / w)))
+        xs = np.linspace(x0, x1, nx)
+        ys = np.linspace(y1, y0, ny)  # top row first, like the occupancy grid
+        field = np.asarray(risk_cost(np.stack(np.meshgrid(xs, ys), axis=-1), grid_map), dtype=np.float64)
+        ax.imshow(
+            field,
+            extent=(x0, x1, y0, y1),
+            origin="upper",
+            cmap="Reds",
+            vmin=0.0,
+            vmax=1.5,
+            interpolation="bilinear",
+            zorder=0,
+        )
+    walls = np.ma.masked_where(~grid_map.occupancy, np.ones_like(grid_map.occupancy, dtype=float))
+    ax.imshow(
+        walls,
+        extent=(x0, x1, y0, y1),
+        origin="upper",
+        cmap=ListedColormap(["#3a3a3a"]),
+        interpolation="nearest",
+        zorder=1,
+    )
+    ax.set_xlim(x0, x1)
+    ax.set_ylim(y0, y1)
+    ax.set_aspect("equal")
+    ax.set_xticks([])
+    ax.set_yticks([])
+
+
+def plot_plans(
+    path: str | Path,
+    grid_map: Any,
+    plans: np.ndarray,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    deltas: Sequence[float],
+    title: str = "",
+    max_deltas: int = 6,
+) -> Path:
+    """Plans of a few queries on the map, one panel per query, one coloured line per Δ.
+
+    plans: [Q, K, n, ≥2] decoded waypoints (xy first); starts, goals: [Q, ≥2]. At most ``max_deltas``
+    evenly spaced Δ of the grid are drawn so the lines stay readable.
+    """
+    plans = np.asarray(plans)
+    q = plans.shape[0]
+    deltas = np.asarray(deltas, dtype=np.float64)
+    pick = np.unique(np.round(np.linspace(0, len(deltas) - 1, min(max_deltas, len(deltas)))).astype(int))
+    cmap = plt.get_cmap(DELTA_CMAP)
+    norm = Normalize(0.0, 1.0)
+    cols = min(q, 4)
+    rows = int(np.ceil(q / cols))
+    fig, axes = plt.subplots(rows, cols, figsize=(3.6 * cols + 0.8, 3.6 * rows), squeeze=False)
+    for i, ax in enumerate(axes.flat):
+        if i >= q:
+            ax.axis("off")
+            continue
+        draw_map(ax, grid_map)
+        for j in pick:
+            xy = np.concatenate([starts[i, None, :2], plans[i, j, :, :2], goals[i, None, :2]])
+            color = cmap(norm(deltas[j]))
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.6, alpha=0.9, zorder=3)
+            ax.plot(
+                plans[i, j, :, 0], plans[i, j, :, 1], "o", color=color, ms=3.2, mec="white", mew=0.4, zorder=4
+            )
+        ax.plot(*starts[i, :2], marker="o", color="#2ca02c", ms=9, mec="black", zorder=5, ls="none")
+        ax.plot(*goals[i, :2], marker="*", color="#ffd700", ms=14, mec="black", zorder=5, ls="none")
+        ax.set_title(f"query {i}", fontsize=9)
+    fig.suptitle(title, fontsize=11)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
+    cbar = fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.85, pad=0.02)
+    cbar.set_label("preference Δ (0 risk-averse → 1 risk-tolerant)")
+    handles = [
+        plt.Line2D([], [], marker="o", color="#2ca02c", mec="black", ls="none", label="start"),
+        plt.Line2D([], [], marker="*", color="#ffd700", mec="black", ms=12, ls="none", label="goal"),
+    ]
+    axes.flat[0].legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.85)
+    return _save(fig, path)
+
+
+def plot_cost_curves(
+    path: str | Path,
+    curves: Mapping[str, Mapping[str, Any]],
+    title: str = "",
+) -> Path:
+    """Mean total plan cost vs Δ, one line per method, 95 % bootstrap band of the mean, dashed linear trend.
+
+    curves: {method: {"deltas": [K], "mean": [K], "lo": [K], "hi": [K]}}.
+    """
+    fig, ax = plt.subplots(figsize=(5.6, 4.0))
+    for i, (name, c) in enumerate(curves.items()):
+        d, m = np.asarray(c["deltas"]), np.asarray(c["mean"])
+        color = _color(name, i)
+        ax.plot(d, m, "-o", color=color, ms=3.5, lw=1.8, label=method_label(name))
+        ax.fill_between(d, np.asarray(c["lo"]), np.asarray(c["hi"]), color=color, alpha=0.18, lw=0)
+        if len(d) >= 2:
+            slope, intercept = np.polyfit(d, m, 1)
+            ax.plot(d, slope * d + intercept, "--", color=color, lw=1.0, alpha=0.8)
+    ax.set_xlabel("preference Δ")
+    ax.set_ylabel("total waypoint cost Σ δ")
+    ax.set_xlim(0, 1)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    return _save(fig, path)
+
+
+def plot_sse_ratio(
+    path: str | Path,
+    ratios: Mapping[str, tuple[float | None, Sequence[float] | None]],
+    title: str = "",
+    x_max: float = 3.0,
+) -> Path:
+    """Waypoint SSE of each method relative to IvI's (reference line at 1.0), like the paper's figure.
+
+    ratios: {method: (ratio, [lo, hi] or None)}. Bars beyond ``x_max`` are cut and labelled "28.8×".
+    """
+    names = [n for n, (r, _) in ratios.items() if r is not None]
+    fig, ax = plt.subplots(figsize=(5.0, 0.55 * max(len(names), 1) + 1.2))
+    for i, name in enumerate(names):
+        r, ci = ratios[name]
+        color = _color(name, i)
+        ax.barh(i, min(r, x_max), color=color, alpha=0.85, height=0.6)
+        if ci is not None:
+            lo, hi = ci
+            ax.errorbar(
+                min(r, x_max),
+                i,
+                xerr=[[min(r, x_max) - min(lo, x_max)], [min(hi, x_max) - min(r, x_max)]],
+                color="black",
+                capsize=3,
+                lw=1,
+            )
+        label = f"{r:.1f}×" if r > x_max else f"{r:.2f}"
+        ax.text(
+            min(r, x_max) - 0.04 * x_max if r > x_max else min(r, x_max) + 0.03 * x_max,
+            i,
+            label,
+            va="center",
+            ha="right" if r > x_max else "left",
+            fontsize=8,
+            color="white" if r > x_max else "black",
+        )
+    ax.axvline(1.0, color="black", ls="--", lw=1)
+    ax.set_yticks(range(len(names)))
+    ax.set_yticklabels([method_label(n) for n in names])
+    ax.invert_yaxis()
+    ax.set_xlim(0, x_max)
+    ax.set_xlabel("waypoint SSE / IvI's")
+    ax.set_title(title, fontsize=10)
+    ax.grid(axis="x", alpha=0.3)
+    return _save(fig, path)
+
+
+def _save(fig: Any, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=130, bbox_inches="tight")
+    plt.close(fig)
+    return path
