@@ -192,7 +192,7 @@ class MoMoRepresentation(Representation):
         sh = [_groups(s, group).unsqueeze(2) for s in shifts]
         with torch.autocast(device_type=h.device.type, dtype=torch.bfloat16, enabled=bf16):
             psi_pair = self.encoder.trunk(h.unsqueeze(1), sc, sh)  # [G, K_i, K_j, d]
-        psi_pair = psi_pair.float()
+        psi_pair = psi_pair.to(phi.dtype)
         diff = _groups(phi, group).unsqueeze(2) - psi_pair
         logits = -0.5 * (diff * diff).sum(-1)  # [G, K_i, K_j]
         psi_f = torch.diagonal(psi_pair, dim1=1, dim2=2).transpose(1, 2).reshape(-1, self.latent_dim)

@@ -1,0 +1,178 @@
+"""Representations: the interface contract, Δ validation, and learning a Δ-dependent world."""
+
+import math
+
+import pytest
+import torch
+
+from momo_rl.models import KINDS, ModelConfig, make_representation
+from momo_rl.models.config import LossConfig
+from momo_rl.models.losses import NormConstraint, contrastive_loss
+
+SMALL = dict(width=16, n_blocks=2, film_width=16, film_layers=2, lowrank_width=16)
+
+
+def _perturb_film(model, std=0.2):
+    """Break the identity FiLM initialisation so Δ really modulates the encoder."""
+    torch.nn.init.normal_(model.film.net[-1].weight, std=std)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_interface_shapes_and_attributes(kind):
+    torch.manual_seed(0)
+    m = make_representation(ModelConfig(kind=kind, obs_dim=3, latent_dim=5, rank=2, **SMALL))
+    if kind == "pca_sa":
+        m.fit(torch.randn(50, 3), torch.rand(50, 1))
+    assert (m.kind, m.obs_dim, m.latent_dim, m.norm_target) == (kind, 3, 5, 10.0)
+    assert m.conditioned == (kind != "ivi")
+    assert m.plans_by == ("interpolation" if kind in ("pca_sa", "vip_sa") else "gauss_markov")
+    obs = torch.randn(7, 2, 3)
+    for delta in (0.3, torch.rand(7, 2), torch.rand(7, 2, 1)):
+        assert m.encode(obs, delta).shape == (7, 2, 5)
+    assert m.transition(torch.rand(6)).shape == (6, 5, 5)
+    assert m.transition(torch.rand(6, 1)).shape == (6, 5, 5)
+    assert m.transition(0.5).shape[-2:] == (5, 5)
+
+
+@pytest.mark.parametrize("kind", KINDS)
+def test_bad_delta_and_obs_are_named(kind):
+    m = make_representation(ModelConfig(kind=kind, **SMALL))
+    if kind == "pca_sa":
+        m.fit(torch.randn(20, 4), torch.rand(20, 1))
+    obs = torch.randn(4, 4)
+    with pytest.raises(ValueError, match="observations"):
+        m.encode(torch.randn(4, 3), 0.5)
+    if m.conditioned:
+        for bad in (float("nan"), 1.5, -0.1):
+            with pytest.raises(ValueError, match=r"\[0, 1\]"):
+                m.encode(obs, torch.full((4,), bad))
+            with pytest.raises(ValueError, match=r"\[0, 1\]"):
+                m.transition(torch.tensor([bad]))
+        with pytest.raises(ValueError, match="need a Δ"):
+            m.encode(obs, None)
+
+
+def test_config_rejects_unknown_kind_and_bad_rank():
+    with pytest.raises(ValueError, match="kind"):
+        ModelConfig(kind="nope").validate()
+    with pytest.raises(ValueError, match="rank"):
+        ModelConfig(rank=5, latent_dim=4).validate()
+
+
+def test_momo_film_starts_at_identity_and_then_modulates():
+    torch.manual_seed(0)
+    m = make_representation(ModelConfig(kind="momo", **SMALL))
+    obs = torch.randn(10, 4)
+    assert torch.allclose(m.encode(obs, 0.0), m.encode(obs, 1.0))  # zero-initialised FiLM output layer
+    assert not torch.allclose(m.transition(0.0), m.transition(1.0))  # U, V are not zero-initialised
+    _perturb_film(m)
+    assert not torch.allclose(m.encode(obs, 0.0), m.encode(obs, 1.0), atol=1e-4)
+    # A_Δ = A0 + U Vᵀ has rank-r perturbation
+    pert = m.transition(0.3) - m.lowrank.A0
+    assert torch.linalg.matrix_rank(pert.detach()) <= m.cfg.rank
+
+
+def test_film_inner_has_more_sites():
+    m = make_representation(ModelConfig(kind="momo", film_inner=True, **SMALL))
+    assert m.encoder.num_sites == 1 + 2 * SMALL["n_blocks"]
+    _perturb_film(m)
+    logits, psi_a, psi_f = m.contrastive_logits(torch.randn(6, 4), torch.randn(6, 4), torch.rand(6, 1))
+    assert logits.shape == (1, 6, 6)
+
+
+@pytest.mark.parametrize("kind", ["momo", "ivi", "ivi_sa"])
+def test_pairwise_logits_match_direct_encoding(kind):
+    """M[i, j] = −½‖A_{Δi} ψ_{Δi}(s_i) − ψ_{Δi}(s⁺_j)‖² from plain encode/transition calls."""
+    torch.manual_seed(1)
+    m = make_representation(ModelConfig(kind=kind, **SMALL)).double()
+    if kind == "momo":
+        _perturb_film(m)
+    B = 6
+    a, f, d = torch.randn(B, 4).double(), torch.randn(B, 4).double(), torch.rand(B, 1).double()
+    logits, psi_a, psi_f = m.contrastive_logits(a, f, d)
+    for i in range(B):
+        phi = m.transition(d[i]).reshape(4, 4) @ m.encode(a[i], d[i])
+        # IvI-SA embeds each future with its own (= the anchor's trajectory's) Δ; MoMo and IvI with Δ_i
+        dj = d if kind == "ivi_sa" else d[i].expand(B, 1)
+        expect = -0.5 * ((phi - m.encode(f, dj)) ** 2).sum(-1)
+        torch.testing.assert_close(logits[0, i], expect)
+    torch.testing.assert_close(psi_f, m.encode(f, d))
+    torch.testing.assert_close(psi_a, m.encode(a, d))
+
+
+def test_negative_groups_are_diagonal_blocks_of_the_full_matrix():
+    torch.manual_seed(2)
+    m = make_representation(ModelConfig(kind="momo", **SMALL)).double()
+    _perturb_film(m)
+    a, f, d = torch.randn(8, 4).double(), torch.randn(8, 4).double(), torch.rand(8, 1).double()
+    full, _, psi_full = m.contrastive_logits(a, f, d)
+    grouped, _, psi_grouped = m.contrastive_logits(a, f, d, group=4)
+    assert grouped.shape == (2, 4, 4)
+    torch.testing.assert_close(grouped[0], full[0, :4, :4])
+    torch.testing.assert_close(grouped[1], full[0, 4:, 4:])
+    torch.testing.assert_close(psi_grouped, psi_full)
+    with pytest.raises(ValueError, match="multiple"):
+        m.contrastive_logits(a, f, d, group=3)
+
+
+def test_pca_sa_fits_principal_directions():
+    g = torch.Generator().manual_seed(0)
+    # variance 9 along x, 1 along y, tiny elsewhere; Δ uniform (variance 1/12)
+    obs = torch.randn(4000, 4, generator=g) * torch.tensor([3.0, 1.0, 0.01, 0.01])
+    delta = torch.rand(4000, 1, generator=g)
+    m = make_representation(ModelConfig(kind="pca_sa", latent_dim=2)).fit(obs, delta)
+    comp = m.components.abs()
+    assert comp[0, 0] > 0.99 and comp[1, 1] > 0.99
+    z = m.encode(obs, delta)
+    assert z.mean(0).abs().max() < 1e-4
+    assert abs(z[:, 0].var().item() - 9.0) < 0.6
+    with pytest.raises(RuntimeError, match="fit"):
+        make_representation(ModelConfig(kind="pca_sa")).encode(obs, delta)
+
+
+# ---- a Δ-dependent world: on a line, Δ = 0 drifts left and Δ = 1 drifts right
+
+def _line_pairs(batch, g):
+    x = torch.rand(batch, 1, generator=g) * 2 - 1
+    delta = (torch.rand(batch, 1, generator=g) < 0.5).float()
+    k = torch.floor(torch.log(torch.rand(batch, 1, generator=g)) / math.log(0.8))  # geometric offsets
+    return x, x + (2 * delta - 1) * 0.05 * (k + 1), delta
+
+
+def _train_line(kind, steps=250, batch=64):
+    torch.manual_seed(0)
+    g = torch.Generator().manual_seed(0)
+    m = make_representation(ModelConfig(kind=kind, obs_dim=1, width=32, n_blocks=2, film_width=32,
+                                         film_layers=2, lowrank_width=16))
+    dual = NormConstraint(10.0, LossConfig().dual_init)
+    opt = torch.optim.Adam([*m.parameters(), *dual.parameters()], lr=3e-3)
+    for _ in range(steps):
+        a, f, d = _line_pairs(batch, g)
+        loss, _, l2 = contrastive_loss(m, a, f, d)
+        opt.zero_grad()
+        (loss + dual(l2)).backward()
+        opt.step()
+    return m
+
+
+def _score(m, anchor, future, delta):
+    phi = (m.transition(delta) @ m.encode(anchor, delta).unsqueeze(-1)).squeeze(-1)
+    return -0.5 * (phi - m.encode(future, delta)).pow(2).sum(-1)
+
+
+@torch.no_grad()
+def _ranks_true_future(m):
+    x = torch.linspace(-0.7, 0.7, 29)[:, None]
+    right, left, one, zero = x + 0.15, x - 0.15, torch.ones_like(x), torch.zeros_like(x)
+    ok_right = _score(m, x, right, one) > _score(m, x, left, one)  # Δ = 1: the true future is to the right
+    ok_left = _score(m, x, left, zero) > _score(m, x, right, zero)  # Δ = 0: ... and to the left
+    return ok_right, ok_left
+
+
+def test_momo_ranking_flips_with_delta_and_ivi_cannot():
+    torch.set_num_threads(1)
+    ok_right, ok_left = _ranks_true_future(_train_line("momo"))
+    assert (ok_right & ok_left).float().mean() >= 0.9, (ok_right, ok_left)
+    ok_right, ok_left = _ranks_true_future(_train_line("ivi", steps=100))
+    # IvI's score ignores Δ, so for no anchor can it rank both futures correctly
+    assert not (ok_right & ok_left).any()

@@ -1,0 +1,323 @@
+"""Train a representation (MoMo, IvI, IvI-SA, PCA-SA, VIP-SA) on a preference-labelled offline dataset.
+
+    python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=momo steps=20000 device=cuda
+    python train_repr.py --config configs/repr/four_obstacles.yaml resume=true      # continue the latest
+
+Reads top to bottom: config → data → model → loop (sample pairs, loss, norm dual, Adam) → checkpoints.
+The run directory holds ``config.json`` (the resolved config), ``metrics.csv`` and ``checkpoints/``;
+``momo_rl.load_representation(run_dir)`` gives the trained model back.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import os
+import random
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from momo_rl.checkpoint import (
+    REPRESENTATION_KIND,
+    CheckpointError,
+    capture_rng_state,
+    check_compatible,
+    checkpoint_path,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    restore_rng_state,
+    save_checkpoint,
+)
+from momo_rl.config import REPO_ROOT, parse_config, to_dict
+from momo_rl.data.dataset import OfflineDataset, load_dataset
+from momo_rl.data.sampler import PairSampler
+from momo_rl.io import ExistsError, atomic_write_json
+from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
+from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
+
+
+@dataclass
+class Config:
+    dataset: str = "data/four_obstacles"  # a directory written by datasets/generate.py (write_dataset)
+    out_dir: str = ""  # "" → runs/repr/<dataset name>-<model.kind>-s<seed>
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    steps: int = 500_000
+    batch_size: int = 256
+    lr: float = 3e-4
+    grad_clip: float = 1.0  # global-norm clip of the model's gradients (0: off)
+    # IvI's reference clips log λ together with the model; its gradient c − l2 (≈ 10 early on) would then
+    # dominate the global norm and shrink every model update, so by default the dual is left out of the clip.
+    clip_dual: bool = False
+    gamma: float = 0.9  # discount of the positive-future offsets
+    max_horizon: int = 200
+    include_zero: bool = True  # offset k = 0 allowed (IvI reference)
+    seed: int = 0
+    device: str = "cpu"
+    threads: int = 0  # torch.set_num_threads (0: torch's default)
+    compile: bool = False  # torch.compile the loss (pays a one-off compile time)
+    log_every: int = 100
+    checkpoint_every: int = 5000
+    keep_checkpoints: int = 2  # most recent checkpoints kept (0: all)
+    resume: bool = False
+    overwrite: bool = False
+    progress: bool = True
+    wandb: bool = False
+    wandb_project: str = "momo-rl"
+    wandb_mode: str = "offline"  # offline | online (online needs WANDB_API_KEY; never prompts)
+    pca_samples: int = 200_000  # PCA-SA: training rows used by the SVD
+    verify_dataset: bool = True
+
+    def validate(self) -> None:
+        self.model.validate()
+        self.loss.validate()
+        for name in ("steps", "batch_size", "log_every", "checkpoint_every", "max_horizon"):
+            if getattr(self, name) < (0 if name == "steps" else 1):
+                raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
+        if not 0 < self.gamma < 1:
+            raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if self.loss.negatives_group and self.batch_size % self.loss.negatives_group:
+            raise ValueError(f"batch_size {self.batch_size} is not a multiple of loss.negatives_group")
+        if self.wandb_mode not in ("offline", "online"):
+            raise ValueError(f"wandb_mode must be offline | online, got {self.wandb_mode!r}")
+
+
+# Keys a resumed run may change; anything else must match the checkpoint (model, loss, data, optimiser).
+RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "compile", "log_every",
+                  "checkpoint_every", "keep_checkpoints", "progress", "wandb", "wandb_project", "wandb_mode",
+                  "verify_dataset", "out_dir", "dataset")
+METRICS = ("step", "loss", "accuracy", "l2", "multiplier", "steps_per_s", "elapsed_s")
+
+
+def resolve_run_dir(cfg: Config) -> Path:
+    if cfg.out_dir:
+        return Path(cfg.out_dir)
+    return REPO_ROOT / "runs" / "repr" / f"{Path(cfg.dataset).name}-{cfg.model.kind}-s{cfg.seed}"
+
+
+def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
+    """Refuse to clobber a run; return the checkpoint to resume from (None: start fresh)."""
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if cfg.resume:
+            return latest_checkpoint(run_dir)
+        if not cfg.overwrite:
+            raise ExistsError(f"{run_dir} already holds a run: pass resume=true to continue it or "
+                              f"overwrite=true to replace it")
+        if not (run_dir / "config.json").exists() and not (run_dir / "checkpoints").exists():
+            raise ExistsError(f"{run_dir} is not a train_repr run directory; refusing to delete it")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return None
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 (seed the legacy global state other code may draw from)
+    torch.manual_seed(seed)
+
+
+class VIPSampler:
+    """VIP tuples (o_0, o, o', g) from one trajectory each: o uniform over steps t, o_0 uniform in the
+    trajectory's steps 0..t, o' the next observation, g the next observation of a step uniform in t..end."""
+
+    def __init__(self, dataset: OfflineDataset, batch_size: int, device: torch.device, seed: int):
+        self.device, self.batch_size = device, batch_size
+        td = dataset.td
+        self.obs = td["observation"].as_subclass(torch.Tensor).to(device)
+        self.next_obs = td["next", "observation"].as_subclass(torch.Tensor).to(device)
+        self.delta = td["delta"].as_subclass(torch.Tensor).to(device)
+        start, length = dataset.traj["start"].long(), dataset.traj["length"].long()
+        self.first = torch.repeat_interleave(start, length).to(device)
+        self.last = torch.repeat_interleave(start + length - 1, length).to(device)
+        self.generator = torch.Generator(device=device).manual_seed(seed)
+
+    def sample(self) -> dict[str, torch.Tensor]:
+        g, B = self.generator, self.batch_size
+        t = torch.randint(self.obs.shape[0], (B,), generator=g, device=self.device)
+        u = torch.rand(2, B, generator=g, device=self.device)
+        first = self.first[t] + (u[0] * (t - self.first[t] + 1)).long().clamp_max(t - self.first[t])
+        goal = t + (u[1] * (self.last[t] - t + 1)).long().clamp_max(self.last[t] - t)
+        return {"first": self.obs[first], "obs": self.obs[t], "next_obs": self.next_obs[t],
+                "goal": self.next_obs[goal], "delta": self.delta[t]}
+
+
+def fit_pca(model: Representation, dataset: OfflineDataset, n: int, seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    rows = torch.randperm(len(dataset), generator=g)[:n]
+    obs = dataset.td["observation"].as_subclass(torch.Tensor)[rows]
+    delta = dataset.td["delta"].as_subclass(torch.Tensor)[rows]
+    model.fit(obs.to(model.mean.device), delta.to(model.mean.device))
+
+
+def open_metrics(path: Path, resume_step: int) -> tuple[csv.DictWriter, object]:
+    """Append to metrics.csv, dropping rows a killed run logged after the checkpoint it resumes from."""
+    rows = []
+    if path.exists() and resume_step > 0:
+        with path.open() as f:
+            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
+    f = path.open("w", newline="")
+    writer = csv.DictWriter(f, fieldnames=METRICS)
+    writer.writeheader()
+    writer.writerows(rows)
+    f.flush()
+    return writer, f
+
+
+def start_wandb(cfg: Config, run_dir: Path):
+    if not cfg.wandb:
+        return None
+    try:
+        import wandb
+    except ImportError:
+        raise RuntimeError("wandb=true but wandb is not installed: pip install wandb, or wandb=false"
+                           ) from None
+    if cfg.wandb_mode == "online" and not os.environ.get("WANDB_API_KEY"):
+        raise RuntimeError("wandb_mode=online needs WANDB_API_KEY in the environment (no login prompt)")
+    return wandb.init(project=cfg.wandb_project, mode=cfg.wandb_mode, dir=str(run_dir), config=to_dict(cfg),
+                      name=run_dir.name, resume="allow")
+
+
+def main(cfg: Config, stop_after: int | None = None) -> Path:
+    """Train and return the run directory. ``stop_after`` ends this call after that many steps without a
+    final checkpoint, as if the process had been killed (used by the resume test)."""
+    cfg.validate()
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    device = torch.device(cfg.device)
+    seed_everything(cfg.seed)
+
+    # ---- data
+    dataset = load_dataset(cfg.dataset, "train", verify=cfg.verify_dataset)
+    obs_dim = int(dataset.td["observation"].shape[-1])
+    if cfg.model.obs_dim != obs_dim:
+        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, obs_dim=obs_dim))
+    run_dir = resolve_run_dir(cfg)
+    resume_from = prepare_run_dir(run_dir, cfg)
+    config_dict = to_dict(cfg)
+    atomic_write_json(run_dir / "config.json", config_dict)
+
+    # ---- model, norm dual, optimiser
+    model = make_representation(cfg.model, device=device)
+    dual = NormConstraint(cfg.model.norm_target, cfg.loss.dual_init, device=device)
+    kind = cfg.model.kind
+    uses_dual = kind in ("momo", "ivi", "ivi_sa")
+    params = list(model.parameters()) + (list(dual.parameters()) if uses_dual else [])
+    optimizer = torch.optim.Adam(params, lr=cfg.lr) if params else None
+    clipped = list(model.parameters()) + (list(dual.parameters()) if cfg.clip_dual and uses_dual else [])
+    if kind == "vip_sa":
+        sampler = VIPSampler(dataset, cfg.batch_size, device, cfg.seed)
+    else:
+        sampler = PairSampler(dataset, cfg.batch_size, cfg.gamma, cfg.max_horizon, cfg.include_zero, device,
+                              seed=cfg.seed)
+    generators = {"sampler": sampler.generator}
+
+    def save(step: int) -> Path:
+        path = save_checkpoint(
+            checkpoint_path(run_dir, step), kind=REPRESENTATION_KIND, step=step, config=config_dict,
+            state={"model": model, "dual": dual, **({"optimizer": optimizer} if optimizer else {})},
+            rng=capture_rng_state(generators), dataset_hash=dataset.content_hash,
+            scaler=dataset.scaler.state_dict(), extra={"obs_dim": obs_dim},
+        )
+        prune_checkpoints(run_dir, cfg.keep_checkpoints)
+        return path
+
+    step = 0
+    if resume_from is not None:
+        ckpt = load_checkpoint(resume_from, map_location=device)
+        check_compatible(ckpt, config=config_dict, dataset_hash=dataset.content_hash,
+                         kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
+        model.load_state_dict(ckpt.state["model"])
+        dual.load_state_dict(ckpt.state["dual"])
+        if optimizer is not None:
+            optimizer.load_state_dict(ckpt.state["optimizer"])
+        restore_rng_state(ckpt.rng, generators)
+        step = ckpt.step
+        print(f"resuming {run_dir} from step {step}")
+
+    # ---- PCA-SA has no training loop: one SVD, one checkpoint
+    if not model.trainable:
+        if resume_from is None:
+            fit_pca(model, dataset, cfg.pca_samples, cfg.seed)
+            save(0)
+        print(f"fitted {kind} on {min(cfg.pca_samples, len(dataset))} rows → {run_dir}")
+        return run_dir
+
+    def loss_fn(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(objective to minimise, logged [loss, accuracy, l2]); the dual term stays out of the log."""
+        if kind == "vip_sa":
+            loss, _ = vip_loss(model, batch["first"], batch["obs"], batch["next_obs"], batch["goal"],
+                               batch["delta"], cfg.loss.vip_gamma, cfg.loss.vip_eps)
+            l2 = model.encode(batch["obs"], batch["delta"]).detach().pow(2).mean()
+            return loss, torch.stack([loss.detach(), loss.new_zeros(()), l2])
+        loss, metrics, l2 = contrastive_loss(model, batch["anchor"], batch["future"], batch["delta"],
+                                             cfg.loss.convention, cfg.loss.negatives_group, cfg.loss.bf16)
+        return loss + dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
+
+    step_loss = torch.compile(loss_fn) if cfg.compile else loss_fn
+    writer, metrics_file = open_metrics(run_dir / "metrics.csv", step)
+    wandb_run = start_wandb(cfg, run_dir)
+
+    # ---- training loop
+    model.train()
+    sums = torch.zeros(3, device=device)  # loss, accuracy, l2 summed over the logging window
+    window_start, window_steps, t0 = time.perf_counter(), 0, time.perf_counter()
+    bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{kind}", dynamic_ncols=True)
+    steps_this_call = 0
+    while step < cfg.steps:
+        batch = sampler.sample()
+        objective, logged = step_loss(batch)
+        optimizer.zero_grad(set_to_none=True)
+        objective.backward()
+        if cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(clipped, cfg.grad_clip)
+        optimizer.step()
+        step += 1
+        steps_this_call += 1
+        window_steps += 1
+        sums += logged
+
+        if step % cfg.log_every == 0 or step == cfg.steps:
+            now = time.perf_counter()
+            mean = (sums / window_steps).tolist()
+            row = {"step": step, "loss": mean[0], "l2": mean[2],
+                   "accuracy": mean[1] if kind != "vip_sa" else "",
+                   "multiplier": float(dual.multiplier) if uses_dual else "",
+                   "steps_per_s": window_steps / (now - window_start), "elapsed_s": now - t0}
+            writer.writerow(row)
+            metrics_file.flush()
+            if wandb_run is not None:
+                wandb_run.log({k: v for k, v in row.items() if v != ""}, step=step)
+            bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
+                            sps=f"{row['steps_per_s']:.1f}")
+            sums.zero_()
+            window_start, window_steps = now, 0
+        bar.update(1)
+        if step % cfg.checkpoint_every == 0 and step < cfg.steps:
+            save(step)
+        if stop_after is not None and steps_this_call >= stop_after:
+            bar.close()
+            metrics_file.close()
+            return run_dir
+
+    bar.close()
+    metrics_file.close()
+    if latest_checkpoint(run_dir) != checkpoint_path(run_dir, step):
+        save(step)
+    if wandb_run is not None:
+        wandb_run.finish()
+    print(f"trained {kind} for {step} steps → {run_dir}")
+    return run_dir
+
+
+if __name__ == "__main__":
+    try:
+        main(parse_config(Config))
+    except (ExistsError, CheckpointError) as e:
+        raise SystemExit(f"error: {e}") from None
