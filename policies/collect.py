@@ -16,6 +16,7 @@ The result is a deterministic function of (map, config, seed, workers).
 from __future__ import annotations
 
 import multiprocessing as mp
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import mujoco
@@ -42,6 +43,7 @@ class CollectConfig:
     # wall would put the same high-cost steps in every risk level's CVaR tail, hiding the route's risk.
     task_max_risk: float = 1.0
     keep_truncated: bool = False
+    chunk_trajectories: int = 4096  # trajectories per independently seeded chunk (the unit of parallelism)
     gamma: float = 0.99  # Q-iteration discount
     pd: PDConfig = field(default_factory=PDConfig)
 
@@ -50,8 +52,8 @@ class CollectConfig:
             raise ValueError("risk_weights must list at least one weight")
         if any(not np.isfinite(w) or w < 0 for w in self.risk_weights):
             raise ValueError(f"risk weights must be finite and >= 0, got {self.risk_weights}")
-        if self.n_trajectories < 1 or self.n_agents < 1 or self.max_steps < 1:
-            raise ValueError("n_trajectories, n_agents and max_steps must be >= 1")
+        if min(self.n_trajectories, self.n_agents, self.max_steps, self.chunk_trajectories) < 1:
+            raise ValueError("n_trajectories, n_agents, max_steps and chunk_trajectories must be >= 1")
         if self.goal_radius <= 0 or self.min_cell_distance < 1:
             raise ValueError("goal_radius must be > 0 and min_cell_distance >= 1")
         if not 0 <= self.task_max_risk <= 1:
@@ -97,11 +99,17 @@ def _draw_tasks(planner: GridPlanner, n: int, min_hops: int, max_risk: float, rn
     return starts, goals, s_rc, g_rc
 
 
-def _collect_worker(
-    grid_map: GridMap, cfg: CollectConfig, first_episode: int, n_episodes: int, seed: int, progress=None
+def _collect_chunk(
+    planner: GridPlanner,
+    cfg: CollectConfig,
+    first_episode: int,
+    n_episodes: int,
+    seed: int,
+    progress: Callable[[int], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
+    """Trajectories ``first_episode .. first_episode + n_episodes - 1`` of the run, from their own seed."""
     rng = np.random.default_rng(seed)
-    planner = GridPlanner(grid_map, cfg.risk_weights, gamma=cfg.gamma)
+    grid_map = planner.grid_map
     n_levels = len(cfg.risk_weights)
     k_agents = min(cfg.n_agents, n_episodes)
     model = point_model(grid_map, k_agents)
@@ -185,8 +193,12 @@ def _collect_worker(
     return out, levels[kept_eps], stats
 
 
-def _worker_entry(args):
-    return _collect_worker(*args)
+_PLANNER: GridPlanner | None = None  # shared with forked workers (copy-on-write), built once per run
+
+
+def _chunk_entry(job: tuple[CollectConfig, int, int, int]):
+    assert _PLANNER is not None
+    return _collect_chunk(_PLANNER, *job)
 
 
 def collect(
@@ -195,34 +207,43 @@ def collect(
     seed: int = 0,
     workers: int = 1,
     device: str | torch.device = "cpu",
-    progress=None,
+    progress: Callable[[int], None] | None = None,
+    planner: GridPlanner | None = None,
 ) -> tuple[TensorDict, torch.Tensor, CollectStats]:
     """Collect ``config.n_trajectories`` trajectories; returns (transitions [N], risk_level [E], stats).
 
-    ``workers`` > 1 splits the trajectories over processes (each with its own seed derived from ``seed``);
-    ``progress(n)`` is called with the number of trajectories finished (single worker only).
+    The run is cut into chunks of ``config.chunk_trajectories`` trajectories, chunk i seeded with
+    ``SeedSequence([seed, i])``: the data depend on (map, config, seed) only, not on ``workers`` (> 1 runs
+    the chunks in forked processes). ``progress(n)`` is told each time n more trajectories are finished.
+    A prebuilt ``planner`` (same map and risk weights) skips the Q-iteration.
     """
+    global _PLANNER
     config.validate()
     grid_map = load_map(grid_map) if isinstance(grid_map, str) else grid_map
     if workers < 1:
         raise ValueError(f"workers must be >= 1, got {workers}")
-    workers = min(workers, config.n_trajectories)
-    bounds = np.linspace(0, config.n_trajectories, workers + 1).astype(int)
+    if planner is None:
+        planner = GridPlanner(grid_map, config.risk_weights, gamma=config.gamma)
+    elif planner.risk_weights != [float(w) for w in config.risk_weights] or planner.grid_map is not grid_map:
+        raise ValueError("the given planner was built for another map or other risk weights")
+    bounds = list(range(0, config.n_trajectories, config.chunk_trajectories)) + [config.n_trajectories]
     jobs = [
-        (
-            grid_map,
-            config,
-            int(bounds[i]),
-            int(bounds[i + 1] - bounds[i]),
-            int(np.random.SeedSequence([seed, i]).generate_state(1)[0]),
-        )
-        for i in range(workers)
+        (config, lo, hi - lo, int(np.random.SeedSequence([seed, i]).generate_state(1)[0]))
+        for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:]))
     ]
-    if workers == 1:
-        results = [_collect_worker(*jobs[0], progress=progress)]
+    if workers == 1 or len(jobs) == 1:
+        results = [_collect_chunk(planner, *job, progress=progress) for job in jobs]
     else:
-        with mp.get_context("fork").Pool(workers) as pool:
-            results = pool.map(_worker_entry, jobs)
+        _PLANNER = planner
+        try:
+            with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+                results = []
+                for (_, _, n_eps, _), result in zip(jobs, pool.imap(_chunk_entry, jobs)):
+                    results.append(result)
+                    if progress is not None:
+                        progress(n_eps)
+        finally:
+            _PLANNER = None
     parts, level_parts, stats = [], [], CollectStats()
     offset = 0
     for out, lv, st in results:

@@ -81,13 +81,22 @@ def test_obstacle_distance_batched_shapes_and_chunking(monkeypatch: pytest.Monke
         obstacle_distance(np.zeros((4, 3)), m)
 
 
+def _box_map(theta: float = 1.5) -> GridMap:
+    """8x8 cells of 1 m: walls at |x|, |y| >= 3 (inner surfaces), a 2x2 block on [-1, 1]^2."""
+    occ = np.zeros((8, 8), bool)
+    occ[0] = occ[-1] = occ[:, 0] = occ[:, -1] = True
+    occ[3:5, 3:5] = True
+    return GridMap("box", occ, cell_size=1.0, theta=theta)
+
+
 def test_proximity_cost_values() -> None:
-    m = load_map("four_obstacles")  # left wall surface at x = -6.0, theta = 1
-    xy = np.array([[-5.9, -5.0], [-5.5, -5.0], [-5.0, -5.0], [-4.5, -5.5]])
-    d = obstacle_distance(xy, m)
-    np.testing.assert_allclose(d[:3], [0.1, 0.5, 1.0], atol=1e-12)
-    np.testing.assert_allclose(risk_cost(xy, m)[:3], [0.9, 0.5, 0.0], atol=1e-12)
-    assert np.all((risk_cost(xy, m) >= 0) & (risk_cost(xy, m) <= 1))
+    m = _box_map(theta=1.5)
+    xy = np.array([[-2.9, -2.0], [-2.5, -2.0], [-2.0, -2.0], [1.6, 1.8], [0.0, 1.2], [0.5, 0.5]])
+    np.testing.assert_allclose(obstacle_distance(xy, m), [0.1, 0.5, 1.0, 1.0, 0.2, 0.0], atol=1e-12)
+    expected = [1 - 0.1 / 1.5, 1 - 0.5 / 1.5, 1 - 1 / 1.5, 1 - 1 / 1.5, 1 - 0.2 / 1.5, 1.0]
+    np.testing.assert_allclose(risk_cost(xy, m), expected, atol=1e-12)
+    far = _box_map(theta=0.4)
+    np.testing.assert_allclose(risk_cost(xy, far), [0.75, 0, 0, 0, 0.5, 1.0], atol=1e-12)
 
 
 def test_field_cost_is_the_gaussian_mixture() -> None:
@@ -141,11 +150,12 @@ def test_registered_envs_api(env_id: str) -> None:
 
 def test_reset_places_exactly_and_seeds_reproduce() -> None:
     env = make_point_env("four_obstacles")
-    obs, info = env.reset(options={"start": (-5.25, 5.75)})
-    np.testing.assert_allclose(obs, [-5.25, 5.75, 0, 0], atol=1e-6)
-    assert info["obstacle_distance"] == pytest.approx(0.25)
+    corner = env.grid_map.cell_centers()[1, 1]  # beside two walls: d_o = half a cell
+    obs, info = env.reset(options={"start": tuple(corner)})
+    np.testing.assert_allclose(obs, [*corner, 0, 0], atol=1e-6)
+    assert info["obstacle_distance"] == pytest.approx(env.grid_map.cell_size / 2)
     with pytest.raises(ValueError, match="free cell"):
-        env.reset(options={"start": (-6.25, 0.0)})
+        env.reset(options={"start": tuple(env.grid_map.cell_centers()[0, 3])})
     a, _ = env.reset(seed=7)
     b, _ = env.reset(seed=7)
     np.testing.assert_array_equal(a, b)
@@ -153,20 +163,25 @@ def test_reset_places_exactly_and_seeds_reproduce() -> None:
 
 def test_dynamics_walls_and_cost_in_info() -> None:
     env = make_point_env("four_obstacles", max_episode_steps=1000)
-    env.reset(options={"start": (-5.25, -5.0)})
-    for _ in range(60):  # push left into the wall at x = -6
+    m = env.grid_map
+    row = 8
+    assert not m.occupancy[row, 1:4].any()
+    wall_x = m.extent[0] + m.cell_size
+    env.reset(options={"start": tuple(m.cell_centers()[row, 2])})
+    for _ in range(60):  # push left into the border wall
         obs, _, _, _, info = env.step(np.array([-1.0, 0.0]))
-    assert obs[0] >= -6.0 + AGENT_RADIUS - 0.02, "the wall stops the ball"
+    assert obs[0] >= wall_x + AGENT_RADIUS - 0.02, "the wall stops the ball"
     assert info["contact"]
-    assert info["cost"] == pytest.approx(1 - info["obstacle_distance"] / env.grid_map.theta)
-    env.reset(options={"start": (-5.0, -5.25)})
+    assert info["cost"] == pytest.approx(1 - info["obstacle_distance"] / m.theta)
+    env.reset(options={"start": tuple(m.cell_centers()[row, 2])})
     obs, *_ = env.step(np.array([1.0, 0.0]))
     assert 0 < obs[2] < 1.0, "one step of full force: a ≈ 24 m/s², dt 0.01"
 
 
 def test_goal_option_terminates_with_reward() -> None:
     env = make_point_env("four_obstacles")
-    env.reset(options={"start": (-5.25, -5.25), "goal": (-5.0, -5.25)})
+    c = env.grid_map.cell_centers()
+    env.reset(options={"start": tuple(c[8, 2]), "goal": tuple(c[8, 3])})
     for _ in range(50):
         _, r, term, _, info = env.step(np.array([1.0, 0.0]))
         if term:
@@ -178,7 +193,8 @@ def test_k_agents_do_not_collide_with_each_other() -> None:
     m = load_map("four_obstacles")
     model = point_model(m, n_agents=3)
     data = mujoco.MjData(model)
-    data.qpos[:] = [-5.0, -5.0, -5.0, -5.0, -5.0, -5.05]  # all on top of each other
+    x, y = m.cell_centers()[8, 2]
+    data.qpos[:] = [x, y, x, y, x, y + 0.05]  # all on top of each other
     data.ctrl[:] = [1, 0, 1, 0, 1, 0]
     for _ in range(20):
         mujoco.mj_step(model, data)

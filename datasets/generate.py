@@ -1,0 +1,139 @@
+"""Generate a preference-labelled Point dataset by the paper's recipe.
+
+    python datasets/generate.py --config configs/datasets/four_obstacles.yaml out=data/four_obstacles seed=0
+    python datasets/generate.py --config configs/datasets/four_obstacles_tiny.yaml out=/tmp/fo overwrite=true
+
+Grid Q-iteration per risk weight w_Δ, a stochastic PD controller tracking the cell waypoints in MuJoCo
+(``policies/collect.py``), then ``momo_rl.data.dataset.write_dataset``: RU CVaR_α labels, the Δ scaler
+fitted on the training split, a stratified held-out split, memmap storage, hashes, written atomically.
+Any bad input (unknown map, α outside (0, 1), an existing ``out`` without ``overwrite=true``) fails before
+anything is written.
+"""
+
+from __future__ import annotations
+
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from momo_rl.config import parse_config, to_dict
+from momo_rl.data.dataset import write_dataset
+from momo_rl.envs import ENV_IDS
+from momo_rl.envs.maps import load_map, map_path
+from momo_rl.io import ExistsError
+from policies.collect import CollectConfig, collect
+
+
+@dataclass
+class GenerateConfig:
+    map: str = "four_obstacles"  # a name in configs/maps/ or a path to a map YAML
+    out: str = "data/four_obstacles"
+    seed: int = 0
+    overwrite: bool = False
+    workers: int = 1  # processes for the collection (the data do not depend on it)
+    alpha: float = 0.9  # CVaR level
+    scaler: str = "quantile"  # Δ scaler: "quantile" | "minmax" | "clipped" (see momo_rl/data/scaler.py)
+    held_fraction: float = 0.1  # held-out trajectories per risk level (the planner's decoding support)
+    collect: CollectConfig = field(default_factory=CollectConfig)
+
+    def validate(self) -> None:
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
+        if not 0.0 < self.held_fraction < 1.0:
+            raise ValueError(f"held_fraction must lie in (0, 1), got {self.held_fraction}")
+        if self.workers < 1:
+            raise ValueError(f"workers must be >= 1, got {self.workers}")
+        self.collect.validate()
+
+
+def env_id_of(map_name: str) -> str | None:
+    return next((env_id for env_id, m in ENV_IDS.items() if m == map_name), None)
+
+
+def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
+    """Collect, label and write the dataset described by ``cfg``; returns its path."""
+    cfg.validate()
+    out = Path(cfg.out)
+    if out.exists() and not cfg.overwrite:
+        raise ExistsError(f"{out} already exists; pass overwrite=true to replace it")
+    grid_map = load_map(cfg.map)  # fails early on an unknown or malformed map
+    torch.set_num_threads(1)  # the collector is numpy/MuJoCo; keep torch from competing for the cores
+
+    t0 = time.perf_counter()
+    with tqdm(
+        total=cfg.collect.n_trajectories,
+        desc=f"collect {grid_map.name}",
+        unit="traj",
+        disable=not show_progress,
+        file=sys.stderr,
+    ) as bar:
+        transitions, risk_level, stats = collect(
+            grid_map, cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update
+        )
+    collect_s = time.perf_counter() - t0
+    if stats.trajectories < 2:
+        raise RuntimeError(f"only {stats.trajectories} trajectories reached their goal; nothing written")
+    metadata = {
+        "env": env_id_of(grid_map.name),
+        "map": grid_map.name,
+        "map_file": str(map_path(cfg.map)),
+        "map_spec": {
+            "cell_size": grid_map.cell_size,
+            "theta": grid_map.theta,
+            "cost": grid_map.cost,
+            "shape": list(grid_map.shape),
+        },
+        "theta": grid_map.theta,
+        "seeds": {"collection": cfg.seed, "split": cfg.seed},
+        "risk_weights": [float(w) for w in cfg.collect.risk_weights],
+        "risk_level_meaning": "index into risk_weights (w_Δ of the grid Q-iteration reward)",
+        "generator": to_dict(cfg),
+        "collection": {
+            "physics_steps": stats.steps,
+            "truncated_dropped": stats.truncated,
+            "seconds": round(collect_s, 2),
+            "transitions_per_s": round(stats.transitions / max(collect_s, 1e-9), 1),
+        },
+        "machine": f"{platform.node()} {platform.machine()} python {platform.python_version()}",
+    }
+    t1 = time.perf_counter()
+    path = write_dataset(
+        out,
+        transitions,
+        risk_level,
+        alpha=cfg.alpha,
+        scaler=cfg.scaler,
+        held_fraction=cfg.held_fraction,
+        seed=cfg.seed,
+        metadata=metadata,
+        overwrite=cfg.overwrite,
+    )
+    write_s = time.perf_counter() - t1
+    summary = {
+        "path": str(path),
+        "trajectories": stats.trajectories,
+        "transitions": stats.transitions,
+        "mean_length": round(stats.transitions / stats.trajectories, 1),
+        "truncated_dropped": stats.truncated,
+        "collect_s": round(collect_s, 1),
+        "write_s": round(write_s, 1),
+        "transitions_per_s": round(stats.transitions / max(collect_s, 1e-9)),
+    }
+    print(json.dumps(summary))
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = parse_config(GenerateConfig, argv)
+    generate(cfg)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
