@@ -1,0 +1,168 @@
+"""train_repr.py end to end on tiny datasets: checkpoints, exact resume, compatibility, corruption."""
+
+import csv
+import importlib.util
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from momo_rl.checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    check_compatible,
+    latest_checkpoint,
+    load_checkpoint,
+    load_representation,
+    restore_rng_state,
+    save_checkpoint,
+)
+from momo_rl.config import ConfigError, load_config, to_dict
+from momo_rl.data.dataset import write_dataset
+from momo_rl.data.synthetic import random_walk_transitions
+from momo_rl.io import ExistsError
+from momo_rl.models import ModelConfig, make_representation
+
+ROOT = Path(__file__).resolve().parent.parent
+_spec = importlib.util.spec_from_file_location("train_repr", ROOT / "train_repr.py")
+train_repr = importlib.util.module_from_spec(_spec)
+sys.modules["train_repr"] = train_repr  # dataclasses look their module up while the file executes
+_spec.loader.exec_module(train_repr)
+
+SMALL = ["model.width=16", "model.n_blocks=2", "model.film_width=16", "model.film_layers=2",
+         "model.lowrank_width=16"]
+
+
+@pytest.fixture(scope="module")
+def datasets(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data")
+    paths = []
+    for seed in (0, 1):
+        td, risk = random_walk_transitions(40, min_length=10, max_length=40, seed=seed)
+        paths.append(write_dataset(root / f"walk{seed}", td, risk, seed=seed))
+    return paths
+
+
+def _cfg(dataset, out, *overrides):
+    return load_config(train_repr.Config, [], [f"dataset={dataset}", f"out_dir={out}", "batch_size=16",
+                                               "log_every=5", "checkpoint_every=10", "progress=false",
+                                               "threads=1", *SMALL, *overrides])
+
+
+def _weights(run_dir):
+    return load_checkpoint(run_dir).state["model"]
+
+
+@pytest.mark.parametrize("kind", ["momo", "vip_sa"])
+def test_killed_and_resumed_run_ends_with_identical_weights(datasets, tmp_path, kind):
+    full = train_repr.main(_cfg(datasets[0], tmp_path / "full", f"model.kind={kind}", "steps=30"))
+    part = _cfg(datasets[0], tmp_path / "part", f"model.kind={kind}", "steps=30")
+    train_repr.main(part, stop_after=17)  # "killed" at step 17: the last checkpoint is step 10
+    assert load_checkpoint(tmp_path / "part").step == 10
+    with pytest.raises(ExistsError, match="resume=true"):
+        train_repr.main(part)
+    resumed = train_repr.main(_cfg(datasets[0], tmp_path / "part", f"model.kind={kind}", "steps=30",
+                                   "resume=true"))
+    a, b = _weights(full), _weights(resumed)
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.equal(a[k], b[k]), k
+    assert load_checkpoint(resumed).step == 30
+    # the metrics log has one row per logging step, the killed run's rows after step 10 dropped
+    with (resumed / "metrics.csv").open() as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [5, 10, 15, 20, 25, 30]
+
+
+def test_resume_refuses_other_dataset_and_incompatible_config(datasets, tmp_path):
+    run = train_repr.main(_cfg(datasets[0], tmp_path / "run", "steps=10"))
+    with pytest.raises(CheckpointError, match="content hash"):
+        train_repr.main(_cfg(datasets[1], run, "steps=20", "resume=true"))
+    with pytest.raises(CheckpointError, match="lr"):
+        train_repr.main(_cfg(datasets[0], run, "steps=20", "resume=true", "lr=0.1"))
+    with pytest.raises(CheckpointError, match="model.width"):
+        train_repr.main(_cfg(datasets[0], run, "steps=20", "resume=true", "model.width=32"))
+    # allowed changes: more steps
+    train_repr.main(_cfg(datasets[0], run, "steps=15", "resume=true"))
+    assert load_checkpoint(run).step == 15
+
+
+def test_checkpoint_round_trip_gives_identical_encodings(datasets, tmp_path):
+    for kind in ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa"):
+        run = train_repr.main(_cfg(datasets[0], tmp_path / kind, f"model.kind={kind}", "steps=5"))
+        model = load_representation(run)
+        again = load_representation(latest_checkpoint(run))
+        obs, delta = torch.randn(9, 4), torch.rand(9)
+        assert torch.equal(model.encode(obs, delta), again.encode(obs, delta))
+        assert model.kind == kind and model.delta_scaler is not None and model.dataset_hash
+    # a model saved by hand comes back bit-identical
+    torch.manual_seed(0)
+    m = make_representation(ModelConfig(kind="momo", width=16, n_blocks=2))
+    torch.nn.init.normal_(m.film.net[-1].weight, std=0.2)
+    path = save_checkpoint(tmp_path / "m.pt", kind="representation", step=0, config={"model": to_dict(m.cfg)},
+                           state={"model": m})
+    back = load_representation(path)
+    obs, delta = torch.randn(5, 4), torch.rand(5, 1)
+    assert torch.equal(m.encode(obs, delta), back.encode(obs, delta))
+    assert torch.equal(m.transition(delta), back.transition(delta))
+
+
+def test_corrupt_truncated_and_foreign_checkpoints_are_clear_errors(tmp_path):
+    m = make_representation(ModelConfig(kind="ivi", width=8, n_blocks=1))
+    path = save_checkpoint(tmp_path / "c.pt", kind="representation", step=3, config={"model": to_dict(m.cfg)},
+                           state={"model": m}, rng=capture_rng_state())
+    data = path.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(data[: len(data) // 2])
+    flipped = bytearray(data)
+    flipped[-10] ^= 0xFF
+    (tmp_path / "flip.pt").write_bytes(bytes(flipped))
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    for name, msg in (("trunc.pt", "corrupt or truncated"), ("flip.pt", "corrupt or truncated"),
+                      ("junk.pt", "not a momo-rl checkpoint"), ("missing.pt", "not found")):
+        with pytest.raises(CheckpointError, match=msg):
+            load_checkpoint(tmp_path / name)
+    sac = save_checkpoint(tmp_path / "sac.pt", kind="sac", step=1, config={}, state={"actor": m})
+    with pytest.raises(CheckpointError, match="not a representation"):
+        load_representation(sac)
+    with pytest.raises(CheckpointError, match="expected 'representation'"):
+        check_compatible(load_checkpoint(sac), kind="representation")
+    (tmp_path / "empty_dir").mkdir()
+    with pytest.raises(CheckpointError, match="no checkpoint"):
+        load_checkpoint(tmp_path / "empty_dir")
+
+
+def test_rng_state_round_trip():
+    g = torch.Generator().manual_seed(5)
+    state = capture_rng_state({"sampler": g})
+    first = (torch.rand(3), torch.rand(2, generator=g))
+    restore_rng_state(state, {"sampler": g})
+    assert torch.equal(first[0], torch.rand(3)) and torch.equal(first[1], torch.rand(2, generator=g))
+    with pytest.raises(CheckpointError, match="other"):
+        restore_rng_state(state, {"other": g})
+
+
+def test_overwrite_and_bad_config(datasets, tmp_path):
+    run = train_repr.main(_cfg(datasets[0], tmp_path / "r", "model.kind=ivi", "steps=5"))
+    train_repr.main(_cfg(datasets[0], run, "model.kind=ivi", "steps=5", "overwrite=true", "seed=1"))
+    assert load_checkpoint(run).config["seed"] == 1
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "precious.txt").write_text("keep me")
+    with pytest.raises(ExistsError, match="not a train_repr run"):
+        train_repr.main(_cfg(datasets[0], tmp_path / "other", "steps=5", "overwrite=true"))
+    with pytest.raises(ConfigError, match="nope"):
+        _cfg(datasets[0], tmp_path / "x", "nope=1")
+    with pytest.raises(ValueError, match="kind"):
+        _cfg(datasets[0], tmp_path / "x", "model.kind=bogus")
+
+
+def test_command_line_entry_point(datasets, tmp_path):
+    out = tmp_path / "cli"
+    recipe = ROOT / "configs" / "repr" / "four_obstacles.yaml"
+    cmd = [sys.executable, str(ROOT / "train_repr.py"), "--config", str(recipe),
+           f"dataset={datasets[0]}", f"out_dir={out}", "model.kind=ivi", "steps=3", "batch_size=8",
+           "progress=false", "threads=1", "log_every=1"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr
+    assert load_checkpoint(out).step == 3
+    assert load_checkpoint(out).config["batch_size"] == 8  # the override beat the recipe's 128
