@@ -1,0 +1,165 @@
+"""Reproduction report: the paper's table columns from ``evaluate``'s metrics.json, beside the paper's values.
+
+:func:`summary_from_metrics` reads one metrics.json (one map, several methods) into
+``{method: {delta_c, spearman_rho, r_norm, sse_ratio}}``; :func:`markdown_report` renders a
+``{env: {method: ...}}`` summary as a markdown table with the paper's number beside each measured one;
+:func:`write_report` writes ``summary.json`` (exactly that schema, nothing else), ``provenance.json``
+(seeds, commands, machine, steps, wall times) and ``summary.md``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+from momo_rl.io import atomic_write_bytes, atomic_write_json
+
+COLUMNS = ("delta_c", "spearman_rho", "r_norm", "sse_ratio")
+COLUMN_TITLES = {"delta_c": "ΔC", "spearman_rho": "ρ", "r_norm": "R_norm", "sse_ratio": "SSE / IvI"}
+METHOD_TITLES = {"momo": "MoMo", "ivi": "IvI", "ivi_sa": "IvI-SA", "pca_sa": "PCA-SA", "vip_sa": "VIP-SA"}
+ENV_TITLES = {
+    "four_obstacles": "Point Four Obstacles",
+    "contour": "Point Contour",
+    "apartment": "Point Apartment (paper: Point Habitat)",
+}
+
+# Paper, Table "risk_profile_metrics" (NOTES §4). The paper's "Point Habitat" is our apartment map. It
+# gives no IvI row (IvI is preference-agnostic, ΔC = 0) and no SSE ratios as numbers (only a figure).
+PAPER_POINT: dict[str, dict[str, dict[str, float]]] = {
+    "four_obstacles": {
+        "momo": {"delta_c": 9.37, "spearman_rho": 0.99, "r_norm": 1.32},
+        "ivi_sa": {"delta_c": 4.94, "spearman_rho": 0.77, "r_norm": 7.75},
+        "pca_sa": {"delta_c": -0.01, "spearman_rho": -0.95, "r_norm": 2.70},
+        "vip_sa": {"delta_c": -0.34, "spearman_rho": -0.32, "r_norm": 13.35},
+    },
+    "contour": {
+        "momo": {"delta_c": 2.36, "spearman_rho": 0.99, "r_norm": 0.78},
+        "ivi_sa": {"delta_c": 1.34, "spearman_rho": 0.85, "r_norm": 10.14},
+        "pca_sa": {"delta_c": 0.00, "spearman_rho": -0.81, "r_norm": 2.78},
+        "vip_sa": {"delta_c": -0.28, "spearman_rho": -0.57, "r_norm": 5.56},
+    },
+    "apartment": {
+        "momo": {"delta_c": 7.29, "spearman_rho": 0.91, "r_norm": 1.42},
+        "ivi_sa": {"delta_c": 15.71, "spearman_rho": 0.96, "r_norm": 2.23},
+        "pca_sa": {"delta_c": 0.01, "spearman_rho": 0.67, "r_norm": 10.64},
+        "vip_sa": {"delta_c": -3.00, "spearman_rho": -0.98, "r_norm": 0.88},
+    },
+}
+
+
+class ReportError(ValueError):
+    """A metrics file that does not have the structure ``evaluate`` writes."""
+
+
+def _number(value: Any, where: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ReportError(f"{where}: expected a number or null, got {value!r}")
+    return float(value) if math.isfinite(value) else None
+
+
+def summary_from_metrics(
+    metrics: Mapping[str, Any], source: str = "metrics.json"
+) -> dict[str, dict[str, Any]]:
+    """``{method: {delta_c, spearman_rho, r_norm, sse_ratio}}`` (seed means) from one evaluate metrics.json.
+
+    Reads ``metrics["methods"][name]["summary"]`` (the mean over training seeds); a metric evaluate could
+    not define (flat curve, no IvI reference) stays ``None``. Missing structure raises ``ReportError``.
+    """
+    methods = metrics.get("methods") if isinstance(metrics, Mapping) else None
+    if not isinstance(methods, Mapping) or not methods:
+        raise ReportError(f"{source}: no 'methods' section (is it evaluate's metrics.json?)")
+    out: dict[str, dict[str, Any]] = {}
+    for name, entry in methods.items():
+        summary = entry.get("summary") if isinstance(entry, Mapping) else None
+        if not isinstance(summary, Mapping):
+            raise ReportError(f"{source}: method {name!r} has no 'summary'")
+        out[str(name)] = {c: _number(summary.get(c), f"{source}: {name}.{c}") for c in COLUMNS}
+    return out
+
+
+def load_summary(path: str | Path) -> dict[str, dict[str, Any]]:
+    path = Path(path)
+    if not path.exists():
+        raise ReportError(f"metrics file not found: {path}")
+    try:
+        metrics = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path} is not valid JSON: {e}") from None
+    return summary_from_metrics(metrics, str(path))
+
+
+def _fmt(value: float | None) -> str:
+    return "n/a" if value is None else f"{value:.2f}"
+
+
+def _ordered(names: Sequence[str]) -> list[str]:
+    known = [m for m in METHOD_TITLES if m in names]
+    return known + sorted(n for n in names if n not in METHOD_TITLES)
+
+
+def markdown_report(
+    summary: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER_POINT,
+    provenance: Mapping[str, Any] | None = None,
+    title: str = "Point reproduction: open-loop planning metrics",
+) -> str:
+    """One table per env: a row per method, each column "ours (paper)"; "—" where the paper has no value."""
+    lines = [f"# {title}", ""]
+    lines += [
+        "Each cell is *measured (paper)*. ΔC = mean plan cost at Δ=1 minus at Δ=0; ρ = Spearman(Δ, mean cost "
+        "curve); R_norm = Σ|second differences| / |ΔC|; SSE / IvI = waypoint error relative to IvI (IvI "
+        "protocol). n/a: undefined (flat curve, or no IvI reference); —: the paper gives no number.",
+        "",
+    ]
+    if provenance:
+        grid = provenance.get("delta_grid")
+        facts = [f"{k}: {provenance[k]}" for k in ("seeds", "machine", "queries") if k in provenance]
+        if grid:
+            facts.append(f"Δ grid: {grid}")
+        if facts:
+            lines += ["; ".join(facts), ""]
+    for env, methods in summary.items():
+        lines += [f"## {ENV_TITLES.get(env, env)}", ""]
+        lines.append("| method | " + " | ".join(COLUMN_TITLES[c] for c in COLUMNS) + " |")
+        lines.append("|---|" + "---:|" * len(COLUMNS))
+        for method in _ordered(list(methods)):
+            ref = paper.get(env, {}).get(method, {})
+            cells = []
+            for c in COLUMNS:
+                ours = _fmt(methods[method].get(c))
+                cells.append(f"{ours} ({_fmt(ref[c])})" if c in ref else f"{ours} (—)")
+            lines.append(f"| {METHOD_TITLES.get(method, method)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_report(
+    out_dir: str | Path,
+    summary: Mapping[str, Mapping[str, Mapping[str, Any]]],
+    provenance: Mapping[str, Any],
+    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER_POINT,
+) -> dict[str, Path]:
+    """Write ``summary.json`` ({env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}),
+    ``provenance.json`` and ``summary.md`` under ``out_dir`` (each atomically)."""
+    out_dir = Path(out_dir)
+    for env, methods in summary.items():
+        for method, row in methods.items():
+            missing = [c for c in COLUMNS if c not in row]
+            if missing:
+                raise ReportError(f"summary[{env!r}][{method!r}] lacks {missing}")
+    clean = {
+        env: {m: {c: row[c] for c in COLUMNS} for m, row in methods.items()}
+        for env, methods in summary.items()
+    }
+    paths = {
+        "summary": atomic_write_json(out_dir / "summary.json", clean),
+        "provenance": atomic_write_json(out_dir / "provenance.json", dict(provenance)),
+    }
+    text = markdown_report(clean, paper, provenance)
+    paths["markdown"] = atomic_write_bytes(out_dir / "summary.md", text.encode())
+    return paths
