@@ -427,6 +427,10 @@ def write_outputs(
 
     k = min(plot_queries, len(queries))
     starts, goals = queries.start.cpu().numpy(), queries.goal.cpu().numpy()
+    labels = [
+        f"trajectory {int(t)} (own Δ = {float(d):.2f})"
+        for t, d in zip(queries.trajectory[:k], queries.delta[:k].tolist())
+    ]
     if k > 0:
         for name, seeds in results.items():
             plots.plot_plans(
@@ -437,6 +441,7 @@ def write_outputs(
                 goals[:k],
                 deltas,
                 title=f"{plots.method_label(name)} plans on {grid_map.name}",
+                query_labels=labels,
             )
     if len(deltas) >= 2:
         curves = {}

@@ -13,7 +13,9 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 from matplotlib.colors import ListedColormap, Normalize  # noqa: E402
 
-DELTA_CMAP = "plasma"  # Δ = 0 (risk-averse) dark blue → Δ = 1 (risk-tolerant) yellow
+# Δ = 0 (risk-averse) dark blue → Δ = 1 (risk-tolerant) orange: plasma without its pale-yellow end,
+# which vanishes on the light cost field.
+DELTA_CMAP = ListedColormap(plt.get_cmap("plasma")(np.linspace(0.0, 0.82, 256)), name="plasma_dark")
 METHOD_COLORS = {
     "momo": "#d62728",
     "ivi": "#7f7f7f",
@@ -21,6 +23,8 @@ METHOD_COLORS = {
     "pca_sa": "#2ca02c",
     "vip_sa": "#9467bd",
 }
+START_COLOR = "#2ecc40"
+GOAL_COLOR = "#17becf"
 METHOD_LABELS = {"momo": "MoMo", "ivi": "IvI", "ivi_sa": "IvI-SA", "pca_sa": "PCA-SA", "vip_sa": "VIP-SA"}
 
 
@@ -33,7 +37,7 @@ def _color(name: str, i: int) -> str:
 
 
 def draw_map(ax: Any, grid_map: Any, resolution: int = 240, cost: bool = True) -> None:
-    """The cost field δ (light to dark red) with the obstacles on top (charcoal), in world coordinates."""
+    """The cost field δ (white to grey) with the obstacles on top (black), in world coordinates."""
     from momo_rl.envs.costs import risk_cost
 
     h, w = grid_map.occupancy.shape
@@ -49,9 +53,9 @@ def draw_map(ax: Any, grid_map: Any, resolution: int = 240, cost: bool = True) -
             field,
             extent=(x0, x1, y0, y1),
             origin="upper",
-            cmap="Reds",
+            cmap="Greys",
             vmin=0.0,
-            vmax=1.5,
+            vmax=1.8,
             interpolation="bilinear",
             zorder=0,
         )
@@ -60,7 +64,7 @@ def draw_map(ax: Any, grid_map: Any, resolution: int = 240, cost: bool = True) -
         walls,
         extent=(x0, x1, y0, y1),
         origin="upper",
-        cmap=ListedColormap(["#3a3a3a"]),
+        cmap=ListedColormap(["#1a1a1a"]),
         interpolation="nearest",
         zorder=1,
     )
@@ -80,6 +84,7 @@ def plot_plans(
     deltas: Sequence[float],
     title: str = "",
     max_deltas: int = 6,
+    query_labels: Sequence[str] | None = None,
 ) -> Path:
     """Plans of a few queries on the map, one panel per query, one coloured line per Δ.
 
@@ -90,7 +95,7 @@ def plot_plans(
     q = plans.shape[0]
     deltas = np.asarray(deltas, dtype=np.float64)
     pick = np.unique(np.round(np.linspace(0, len(deltas) - 1, min(max_deltas, len(deltas)))).astype(int))
-    cmap = plt.get_cmap(DELTA_CMAP)
+    cmap = DELTA_CMAP
     norm = Normalize(0.0, 1.0)
     cols = min(q, 4)
     rows = int(np.ceil(q / cols))
@@ -107,18 +112,23 @@ def plot_plans(
             ax.plot(
                 plans[i, j, :, 0], plans[i, j, :, 1], "o", color=color, ms=3.2, mec="white", mew=0.4, zorder=4
             )
-        ax.plot(*starts[i, :2], marker="o", color="#2ca02c", ms=9, mec="black", zorder=5, ls="none")
-        ax.plot(*goals[i, :2], marker="*", color="#ffd700", ms=14, mec="black", zorder=5, ls="none")
-        ax.set_title(f"query {i}", fontsize=9)
+        ax.plot(*starts[i, :2], marker="o", color=START_COLOR, ms=9, mec="black", zorder=5, ls="none")
+        ax.plot(*goals[i, :2], marker="*", color=GOAL_COLOR, ms=15, mec="black", zorder=5, ls="none")
+        ax.set_title(f"query {i}" if query_labels is None else query_labels[i], fontsize=9)
     fig.suptitle(title, fontsize=11)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=cmap)
     cbar = fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.85, pad=0.02)
     cbar.set_label("preference Δ (0 risk-averse → 1 risk-tolerant)")
     handles = [
-        plt.Line2D([], [], marker="o", color="#2ca02c", mec="black", ls="none", label="start"),
-        plt.Line2D([], [], marker="*", color="#ffd700", mec="black", ms=12, ls="none", label="goal"),
+        plt.Line2D([], [], marker="o", color=START_COLOR, mec="black", ms=8, ls="none", label="start"),
+        plt.Line2D([], [], marker="*", color=GOAL_COLOR, mec="black", ms=13, ls="none", label="goal"),
+        plt.Line2D([], [], marker="o", color="grey", ms=4, label="decoded waypoints"),
+        plt.Rectangle((0, 0), 1, 1, color="#9a9a9a", label="cost δ (darker = higher)"),
+        plt.Rectangle((0, 0), 1, 1, color="#1a1a1a", label="obstacle"),
     ]
-    axes.flat[0].legend(handles=handles, loc="lower left", fontsize=7, framealpha=0.85)
+    fig.legend(
+        handles=handles, loc="lower center", ncol=5, fontsize=8, frameon=False, bbox_to_anchor=(0.45, -0.04)
+    )
     return _save(fig, path)
 
 
@@ -144,7 +154,7 @@ def plot_cost_curves(
     ax.set_ylabel("total waypoint cost Σ δ")
     ax.set_xlim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, title="band: 95 % CI of the mean; dashed: linear trend", title_fontsize=7)
     ax.set_title(title, fontsize=10)
     return _save(fig, path)
 
@@ -153,38 +163,39 @@ def plot_sse_ratio(
     path: str | Path,
     ratios: Mapping[str, tuple[float | None, Sequence[float] | None]],
     title: str = "",
-    x_max: float = 3.0,
+    x_max: float | None = None,
 ) -> Path:
     """Waypoint SSE of each method relative to IvI's (reference line at 1.0), like the paper's figure.
 
-    ratios: {method: (ratio, [lo, hi] or None)}. Bars beyond ``x_max`` are cut and labelled "28.8×".
+    ratios: {method: (ratio, [lo, hi] or None)}. Bars beyond ``x_max`` are cut and labelled "28.8×"
+    (default axis: 0–2, or 0–3 when some ratio exceeds 1.8).
     """
     names = [n for n, (r, _) in ratios.items() if r is not None]
+    if x_max is None:  # room for ratios up to 2, cut anything beyond 3
+        x_max = 2.0 if max((ratios[n][0] for n in names), default=0.0) < 1.8 else 3.0
     fig, ax = plt.subplots(figsize=(5.0, 0.55 * max(len(names), 1) + 1.2))
     for i, name in enumerate(names):
         r, ci = ratios[name]
-        color = _color(name, i)
-        ax.barh(i, min(r, x_max), color=color, alpha=0.85, height=0.6)
+        shown = min(r, x_max)
+        ax.barh(i, shown, color=_color(name, i), alpha=0.85, height=0.6)
+        right = shown
         if ci is not None:
-            lo, hi = ci
-            ax.errorbar(
-                min(r, x_max),
+            lo, hi = min(ci[0], x_max), min(ci[1], x_max)
+            ax.errorbar(shown, i, xerr=[[shown - lo], [hi - shown]], color="black", capsize=3, lw=1)
+            right = hi
+        if r > x_max:  # cut bar: its value written inside, like the paper's "28.8×"
+            ax.text(
+                x_max * 0.97,
                 i,
-                xerr=[[min(r, x_max) - min(lo, x_max)], [min(hi, x_max) - min(r, x_max)]],
-                color="black",
-                capsize=3,
-                lw=1,
+                f"{r:.1f}×",
+                va="center",
+                ha="right",
+                fontsize=8,
+                color="white",
+                fontweight="bold",
             )
-        label = f"{r:.1f}×" if r > x_max else f"{r:.2f}"
-        ax.text(
-            min(r, x_max) - 0.04 * x_max if r > x_max else min(r, x_max) + 0.03 * x_max,
-            i,
-            label,
-            va="center",
-            ha="right" if r > x_max else "left",
-            fontsize=8,
-            color="white" if r > x_max else "black",
-        )
+        else:
+            ax.text(right + 0.02 * x_max, i, f"{r:.2f}", va="center", ha="left", fontsize=8)
     ax.axvline(1.0, color="black", ls="--", lw=1)
     ax.set_yticks(range(len(names)))
     ax.set_yticklabels([method_label(n) for n in names])

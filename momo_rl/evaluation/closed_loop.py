@@ -1,0 +1,409 @@
+"""Closed loop: a tracker follows each plan's waypoints to the goal in the real environment.
+
+The plan is held by a TorchRL transform, :class:`WaypointFollower`, on top of the batched goal env
+(``policies/goal_env.py``, all rollouts stepped at once in one MuJoCo model). It writes the tracker's
+``goal`` at every step: the current waypoint, advanced once the agent is within ``switch_radius`` of it
+or has spent ``waypoint_steps`` steps on it; after the last waypoint the query's goal, and the rollout
+terminates once the agent is within ``goal_radius`` of it. Trackers are ``TensorDictModule``s reading
+``observation`` and ``goal`` and writing ``action``: the SAC tracker (``policies.sac.load_tracker``) or
+the PD controller (:class:`PDTracker`, ``policies/pd.py``).
+
+Per rollout (:func:`roll_out`): the realised trajectory, per-step costs δ of the states reached (the
+quantity the dataset labels are made of), realised CVaR_α with the dataset's α
+(``momo_rl.data.cvar.cvar``), total cost, success, steps to goal (``max_steps`` when it failed: a
+censored value, read it together with success) and steps in contact with an obstacle.
+:func:`summarize_closed_loop` aggregates per Δ (means with bootstrap CIs over queries, success rates) and
+ranks: Spearman(Δ, mean realised CVaR) and Spearman(Δ, mean steps to goal).
+:func:`evaluate` is the ``evaluate --closed-loop`` hook (the open-loop plans are reused as they are).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import Unbounded
+from torchrl.envs import Transform, TransformedEnv
+from torchrl.envs.utils import step_mdp
+
+from momo_rl.data.cvar import cvar
+from momo_rl.evaluation.metrics import summarize_costs
+from policies.goal_env import GoalEnvConfig, make_goal_env
+from policies.pd import PDConfig, pd_action
+
+__all__ = [
+    "ClosedLoopConfig",
+    "PDTracker",
+    "Rollouts",
+    "WaypointFollower",
+    "add_arguments",
+    "evaluate",
+    "make_tracker",
+    "roll_out",
+    "summarize_closed_loop",
+]
+
+
+@dataclass
+class ClosedLoopConfig:
+    switch_radius: float = 0.25  # metres: move on to the next waypoint inside this distance
+    waypoint_steps: int = 100  # ... or after this many steps on one waypoint
+    goal_radius: float = 0.25  # metres: the rollout succeeds inside this distance of the goal
+    max_steps: int = 1000  # step budget of a rollout
+    alpha: float = 0.9  # CVaR level (use the dataset's)
+
+    def validate(self) -> None:
+        if not (self.switch_radius > 0 and self.goal_radius > 0):
+            raise ValueError(f"radii must be > 0: switch {self.switch_radius}, goal {self.goal_radius}")
+        if self.waypoint_steps < 1 or self.max_steps < 1:
+            raise ValueError(f"step budgets must be >= 1: {self.waypoint_steps}, {self.max_steps}")
+        if not 0.0 < self.alpha < 1.0:
+            raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
+
+
+class WaypointFollower(Transform):
+    """Holds one plan per rollout and steers the env's ``goal`` through it (module docstring).
+
+    ``waypoints`` [B, n, goal_dim] and ``goal`` [B, goal_dim] are in goal space (e.g. xy). Adds
+    ``waypoint_index`` [B, 1] (n = heading for the goal) and sets ``terminated`` when the goal is reached.
+    """
+
+    def __init__(
+        self,
+        waypoints: torch.Tensor,
+        goal: torch.Tensor,
+        switch_radius: float,
+        waypoint_steps: int,
+        goal_radius: float,
+    ) -> None:
+        super().__init__(in_keys=[], out_keys=["goal", "waypoint_index"])
+        if (
+            waypoints.ndim != 3
+            or goal.ndim != 2
+            or waypoints.shape[0] != goal.shape[0]
+            or waypoints.shape[-1] != goal.shape[-1]
+        ):
+            raise ValueError(
+                f"waypoints [B, n, g] and goal [B, g] do not fit: {tuple(waypoints.shape)}, "
+                f"{tuple(goal.shape)}"
+            )
+        if not (torch.isfinite(waypoints).all() and torch.isfinite(goal).all()):
+            raise ValueError("waypoints or goal contain NaN/inf")
+        self.targets = torch.cat([waypoints, goal[:, None]], dim=1)  # [B, n + 1, g]
+        self.switch_radius, self.waypoint_steps, self.goal_radius = switch_radius, waypoint_steps, goal_radius
+        b = goal.shape[0]
+        self.index = torch.zeros(b, dtype=torch.long, device=goal.device)
+        self.steps_on = torch.zeros(b, dtype=torch.long, device=goal.device)
+
+    @property
+    def n_waypoints(self) -> int:
+        return self.targets.shape[1] - 1
+
+    def _current(self) -> torch.Tensor:
+        return self.targets[torch.arange(len(self.index), device=self.index.device), self.index]
+
+    def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
+        reset = tensordict.get("_reset", None) if tensordict is not None else None
+        mask = torch.ones_like(self.index, dtype=torch.bool) if reset is None else reset.reshape(-1)
+        self.index[mask] = 0
+        self.steps_on[mask] = 0
+        tensordict_reset.set("goal", self._current().to(tensordict_reset.device))
+        tensordict_reset.set("waypoint_index", self.index[:, None].clone())
+        return tensordict_reset
+
+    def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
+        pos = next_tensordict.get("achieved_goal")
+        dist = (pos - self._current()).norm(dim=-1)
+        self.steps_on += 1
+        on_waypoint = self.index < self.n_waypoints
+        advance = on_waypoint & ((dist <= self.switch_radius) | (self.steps_on >= self.waypoint_steps))
+        self.index[advance] += 1
+        self.steps_on[advance] = 0
+        at_goal = (pos - self.targets[:, -1]).norm(dim=-1) <= self.goal_radius
+        arrived = (self.index == self.n_waypoints) & at_goal
+        next_tensordict.set("goal", self._current())
+        next_tensordict.set("waypoint_index", self.index[:, None].clone())
+        terminated = next_tensordict.get("terminated") | arrived[:, None]
+        next_tensordict.set("terminated", terminated)
+        next_tensordict.set("done", next_tensordict.get("done") | terminated)
+        return next_tensordict
+
+    def transform_observation_spec(self, observation_spec):
+        b = self.index.shape[0]
+        spec = Unbounded((b, 1), dtype=torch.long, device=observation_spec.device)
+        observation_spec["waypoint_index"] = spec
+        return observation_spec
+
+
+class PDTracker(TensorDictModuleBase):
+    """The PD controller of ``policies/pd.py`` (no noise) as a tracker: a = clip(kp·(goal − pos) − kd·vel)."""
+
+    def __init__(
+        self,
+        config: PDConfig | None = None,
+        position_index: Sequence[int] = (0, 1),
+        velocity_index: Sequence[int] = (2, 3),
+    ) -> None:
+        super().__init__()
+        self.config = config or PDConfig(noise=0.0)
+        self.position_index, self.velocity_index = list(position_index), list(velocity_index)
+        self.in_keys, self.out_keys = ["observation", "goal"], ["action"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        obs = tensordict.get("observation")
+        o, g = obs.detach().cpu().numpy(), tensordict.get("goal").detach().cpu().numpy()
+        pos, vel = o[..., self.position_index], o[..., self.velocity_index]
+        a = pd_action(g, pos, vel, self.config.kp, self.config.kd)
+        tensordict.set("action", torch.as_tensor(a, dtype=obs.dtype, device=obs.device))
+        return tensordict
+
+
+def make_tracker(spec: str, env: GoalEnvConfig, device: str | torch.device = "cpu") -> TensorDictModuleBase:
+    """``"pd"`` → :class:`PDTracker`; anything else is a SAC tracker checkpoint (file or run directory),
+    refused with ``CheckpointError`` when it was trained on another env than ``env``."""
+    if spec == "pd":
+        return PDTracker()
+    from policies.sac import load_tracker
+
+    return load_tracker(spec, env, device=device)
+
+
+@dataclass
+class Rollouts:
+    """B closed-loop rollouts, padded to T steps (``steps`` [B] valid steps each)."""
+
+    positions: torch.Tensor  # [B, T + 1, goal_dim] start, then the state after each step
+    costs: torch.Tensor  # [B, T] δ of the state reached at each step
+    contact: torch.Tensor  # [B, T] bool
+    waypoint_index: torch.Tensor  # [B, T]
+    steps: torch.Tensor  # [B] steps to goal (max_steps when it failed)
+    success: torch.Tensor  # [B] bool
+    cvar: torch.Tensor  # [B] realised CVaR_α over the valid steps
+    total_cost: torch.Tensor  # [B]
+    contact_steps: torch.Tensor  # [B]
+    wall_s: float
+
+    def numpy(self) -> dict[str, np.ndarray]:
+        names = [f.name for f in dataclasses.fields(self) if f.name != "wall_s"]
+        return {name: getattr(self, name).cpu().numpy() for name in names}
+
+
+def roll_out(
+    tracker: TensorDictModuleBase,
+    env_cfg: GoalEnvConfig,
+    starts: torch.Tensor,
+    waypoints: torch.Tensor,
+    goals: torch.Tensor,
+    cfg: ClosedLoopConfig | None = None,
+    device: str | torch.device = "cpu",
+) -> Rollouts:
+    """B rollouts at once: ``starts`` [B, g], ``waypoints`` [B, n, g], ``goals`` [B, g] (g: goal dims)."""
+    cfg = cfg or ClosedLoopConfig()
+    cfg.validate()
+    device = torch.device(device)
+    starts, waypoints, goals = (t.to(device, torch.float32) for t in (starts, waypoints, goals))
+    b = starts.shape[0]
+    if b == 0:
+        raise ValueError("no rollouts: starts is empty")
+    base = make_goal_env(env_cfg, b, sample_goals=False, device=device)
+    follower = WaypointFollower(waypoints, goals, cfg.switch_radius, cfg.waypoint_steps, cfg.goal_radius)
+    env = TransformedEnv(base, follower)
+    t_max = cfg.max_steps
+    positions = torch.zeros(b, t_max + 1, base.goal_dim, device=device)
+    costs = torch.zeros(b, t_max, device=device)
+    contact = torch.zeros(b, t_max, dtype=torch.bool, device=device)
+    index = torch.zeros(b, t_max, dtype=torch.long, device=device)
+    finished = torch.zeros(b, dtype=torch.bool, device=device)
+    steps = torch.full((b,), t_max, dtype=torch.long, device=device)
+
+    tic = time.perf_counter()
+    td = env.reset(TensorDict({"start": starts}, batch_size=[b], device=device))
+    positions[:, 0] = td.get("achieved_goal")
+    t = 0
+    with torch.no_grad():
+        for t in range(t_max):
+            td = env.step(tracker(td))
+            nxt = td.get("next")
+            positions[:, t + 1] = nxt.get("achieved_goal")
+            costs[:, t] = nxt.get("cost").squeeze(-1)
+            contact[:, t] = nxt.get("contact").squeeze(-1)
+            index[:, t] = nxt.get("waypoint_index").squeeze(-1)
+            arrived = nxt.get("terminated").squeeze(-1) & ~finished
+            steps[arrived] = t + 1
+            finished |= arrived
+            if finished.all():
+                break
+            td = step_mdp(td)
+    t_used = t + 1
+    valid = torch.arange(t_used, device=device) < steps[:, None]
+    costs, contact, index = costs[:, :t_used], contact[:, :t_used], index[:, :t_used]
+    return Rollouts(
+        positions=positions[:, : t_used + 1],
+        costs=costs,
+        contact=contact,
+        waypoint_index=index,
+        steps=steps,
+        success=finished,
+        cvar=cvar(costs, cfg.alpha, lengths=steps.clamp(max=t_used)),
+        total_cost=(costs * valid).sum(1),
+        contact_steps=(contact & valid).sum(1),
+        wall_s=time.perf_counter() - tic,
+    )
+
+
+def summarize_closed_loop(
+    rollouts: Rollouts, n_queries: int, deltas: Sequence[float], n_boot: int = 1000, seed: int = 0
+) -> dict[str, Any]:
+    """Per-Δ statistics of Q × K rollouts laid out query-major (rollout q·K + k = query q at deltas[k]).
+
+    For each metric (realised CVaR, total cost, steps to goal, contact steps): mean per Δ with a 95 %
+    bootstrap CI over queries, Spearman(Δ, mean curve) with its CI, median per-query Spearman; success
+    rate per Δ. Headline: ``spearman_delta_cvar``, ``spearman_delta_steps``, ``min_success``.
+    """
+    k = len(deltas)
+    if rollouts.steps.numel() != n_queries * k:
+        raise ValueError(f"{rollouts.steps.numel()} rollouts do not make {n_queries} queries x {k} deltas")
+
+    def grid(x: torch.Tensor) -> np.ndarray:
+        return x.detach().cpu().double().numpy().reshape(n_queries, k)
+
+    out: dict[str, Any] = {"queries": n_queries, "deltas": [float(d) for d in deltas]}
+    for name, values in (
+        ("realized_cvar", rollouts.cvar),
+        ("total_cost", rollouts.total_cost),
+        ("steps_to_goal", rollouts.steps),
+        ("contact_steps", rollouts.contact_steps),
+    ):
+        s = summarize_costs(grid(values), deltas, n_boot=n_boot, seed=seed)
+        out[name] = {
+            "by_delta": {
+                key: {"mean": v["mean"], "mean_ci": v["mean_ci"], "median": v["median"]}
+                for key, v in s["cost_by_delta"].items()
+            },
+            "spearman": s["spearman_rho"],
+            "spearman_ci": s["spearman_rho_ci"],
+            "median_query_spearman": s["median_query_rho"],
+            "delta_change": s["delta_c"],
+            "notes": s["notes"],
+        }
+    success = grid(rollouts.success.float())
+    rng = np.random.default_rng(seed)
+    boot = success[rng.integers(0, n_queries, size=(n_boot, n_queries))].mean(1)  # [n_boot, K]
+    lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
+    out["success_by_delta"] = {
+        f"{d:.6g}": {"rate": float(success[:, j].mean()), "ci": [float(lo[j]), float(hi[j])]}
+        for j, d in enumerate(deltas)
+    }
+    out["spearman_delta_cvar"] = out["realized_cvar"]["spearman"]
+    out["spearman_delta_steps"] = out["steps_to_goal"]["spearman"]
+    out["min_success"] = float(success.mean(0).min())
+    out["success"] = float(success.mean())
+    out["contact_rate"] = float((rollouts.contact_steps > 0).float().mean())
+    return out
+
+
+# -- the `evaluate --closed-loop` hook ---------------------------------------------------------------------
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    g = parser.add_argument_group("closed loop (--closed-loop)")
+    g.add_argument(
+        "--tracker",
+        action="append",
+        default=[],
+        metavar="[NAME=]PATH",
+        help="SAC tracker checkpoint (train_tracker.py run dir or tracker.pt); repeatable. "
+        "The PD controller is always evaluated too, as 'pd'",
+    )
+    g.add_argument(
+        "--switch-radius",
+        type=float,
+        default=ClosedLoopConfig.switch_radius,
+        help="metres: next waypoint inside this distance",
+    )
+    g.add_argument(
+        "--waypoint-steps",
+        type=int,
+        default=ClosedLoopConfig.waypoint_steps,
+        help="next waypoint after this many steps on one",
+    )
+    g.add_argument(
+        "--goal-radius",
+        type=float,
+        default=ClosedLoopConfig.goal_radius,
+        help="metres: success inside this distance of the goal",
+    )
+    g.add_argument(
+        "--max-steps", type=int, default=ClosedLoopConfig.max_steps, help="step budget per rollout"
+    )
+
+
+def evaluate(context: Any) -> dict[str, Any]:
+    """Roll out every tracker through every method's plans (first training seed) on the Δ grid."""
+    from momo_rl.checkpoint import CheckpointError
+    from momo_rl.evaluation.cli import EvaluationError
+
+    args = context.args
+    alpha = float(context.dataset.meta.get("alpha", 0.9))
+    cfg = ClosedLoopConfig(
+        switch_radius=getattr(args, "switch_radius", ClosedLoopConfig.switch_radius),
+        waypoint_steps=getattr(args, "waypoint_steps", ClosedLoopConfig.waypoint_steps),
+        goal_radius=getattr(args, "goal_radius", ClosedLoopConfig.goal_radius),
+        max_steps=getattr(args, "max_steps", ClosedLoopConfig.max_steps),
+        alpha=alpha,
+    )
+    try:
+        cfg.validate()
+    except ValueError as e:
+        raise EvaluationError(f"closed loop: {e}") from None
+    env_cfg = GoalEnvConfig(map=context.grid_map.name)
+    trackers: dict[str, TensorDictModuleBase] = {"pd": PDTracker()}
+    sources = {"pd": "policies/pd.py PD controller, no noise"}
+    for item in getattr(args, "tracker", []):
+        name, path = item.split("=", 1) if "=" in item else ("sac" if "sac" not in trackers else item, item)
+        sources[name] = path
+        try:
+            trackers[name] = make_tracker(path, env_cfg, device=context.device)
+        except CheckpointError as e:
+            raise EvaluationError(f"--tracker {path}: {e}") from None
+
+    goal_index = torch.as_tensor(env_cfg.goal_index)
+    queries = context.queries
+    q, k = len(queries), len(context.deltas)
+    starts = queries.start[:, goal_index].cpu().repeat_interleave(k, 0)  # query-major: q·K + k
+    goals = queries.goal[:, goal_index].cpu().repeat_interleave(k, 0)
+    report: dict[str, Any] = {
+        "protocol": {
+            **dataclasses.asdict(cfg),
+            "map": context.grid_map.name,
+            "queries": q,
+            "deltas": list(context.deltas),
+            "trackers": sources,
+            "plans": "the open-loop plans of each method's first checkpoint",
+            "costs": "δ of the state reached at each step, up to arrival (or max_steps)",
+            "steps_to_goal": "max_steps for a failed rollout (censored)",
+        },
+        "methods": {},
+    }
+    arrays: dict[str, np.ndarray] = {}
+    for method, seeds in context.results.items():
+        plans = torch.as_tensor(seeds[0].plans, dtype=torch.float32)  # [Q, K, n, obs_dim]
+        waypoints = plans[..., goal_index].reshape(q * k, plans.shape[2], len(goal_index))
+        report["methods"][method] = {}
+        for tname, tracker in trackers.items():
+            r = roll_out(tracker, env_cfg, starts, waypoints, goals, cfg, device=context.device)
+            summary = summarize_closed_loop(r, q, context.deltas, n_boot=args.bootstrap, seed=args.seed)
+            summary["wall_s"] = round(r.wall_s, 2)
+            report["methods"][method][tname] = summary
+            for key, value in r.numpy().items():
+                arrays[f"{method}/{tname}/{key}"] = value
+    np.savez_compressed(context.out_dir / "closed_loop.npz", **arrays)
+    return report

@@ -1,0 +1,272 @@
+"""The `evaluate` command end to end on a small collected Point dataset with saved checkpoints."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from momo_rl.checkpoint import save_checkpoint
+from momo_rl.config import to_dict
+from momo_rl.data.dataset import load_dataset, write_dataset
+from momo_rl.evaluation.cli import EvaluationError, main, parse_deltas
+from momo_rl.models.config import ModelConfig
+from momo_rl.models.representation import make_representation
+
+MAP = "four_obstacles"
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    from policies.collect import CollectConfig, collect
+
+    torch.manual_seed(0)
+    root = tmp_path_factory.mktemp("evaluate")
+    td, risk, _ = collect(MAP, CollectConfig(n_trajectories=80, n_agents=80), seed=0)
+    data = write_dataset(
+        root / "data",
+        td,
+        risk,
+        held_fraction=0.25,
+        seed=0,
+        metadata={"map": MAP, "env": "momo_rl/PointFourObstacles-v0"},
+    )
+    train = load_dataset(data, "train")
+    paths = {"data": data, "root": root}
+    for kind in ("momo", "ivi", "ivi_sa", "pca_sa"):
+        cfg = ModelConfig(kind=kind, width=32, n_blocks=2)
+        rep = make_representation(cfg)
+        if kind == "pca_sa":
+            rep.fit(train.td["observation"], train.td["delta"])
+        paths[kind] = save_checkpoint(
+            root / f"{kind}.pt",
+            kind="representation",
+            step=0,
+            config={"model": to_dict(cfg), "map": MAP},
+            state={"model": rep},
+            dataset_hash=train.content_hash,
+            scaler=train.scaler.state_dict(),
+        )
+    other = make_representation(ModelConfig(kind="momo", width=32, n_blocks=2))
+    paths["other_env"] = save_checkpoint(
+        root / "other.pt",
+        kind="representation",
+        step=0,
+        config={"model": to_dict(other.cfg), "data": {"map": "contour"}},
+        state={"model": other},
+        dataset_hash="another-dataset",
+    )
+    paths["anonymous"] = save_checkpoint(
+        root / "anon.pt",
+        kind="representation",
+        step=0,
+        config={"model": to_dict(other.cfg)},
+        state={"model": other},
+        dataset_hash="another-dataset",
+    )
+    return paths
+
+
+def strict_json(path: Path) -> dict:
+    def no_nan(token: str) -> float:
+        raise AssertionError(f"metrics.json is not strict JSON: {token}")
+
+    return json.loads(path.read_text(), parse_constant=no_nan)
+
+
+def test_parse_deltas_forms_users_type() -> None:
+    assert parse_deltas("0.3") == [0.3]
+    assert parse_deltas("0,0.5,1") == [0.0, 0.5, 1.0]
+    assert parse_deltas("1, 0.5,0,0.5") == [0.0, 0.5, 1.0]
+    assert parse_deltas("0..1") == pytest.approx(np.linspace(0, 1, 11).tolist())
+    assert len(parse_deltas("0..1:21")) == 21 and parse_deltas("0..1:21")[1] == pytest.approx(0.05)
+    assert parse_deltas("0.2..0.8:4") == pytest.approx([0.2, 0.4, 0.6, 0.8])
+    for bad, match in [
+        ("1.5", "in \\[0, 1\\]"),
+        ("nan", "in \\[0, 1\\]"),
+        ("-0.1", "in \\[0, 1\\]"),
+        ("0..2", "in \\[0, 1\\]"),
+        ("a", "not a number"),
+        ("0,,1", "expected"),
+        ("", "expected"),
+        ("1..0", "start < end"),
+        ("0..1:1", "at least 2"),
+        ("0..1:x", "not an int"),
+    ]:
+        with pytest.raises(EvaluationError, match=match):
+            parse_deltas(bad)
+
+
+def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
+    out = workspace["root"] / "eval"
+    rc = main(
+        [
+            "--checkpoints",
+            f"momo={workspace['momo']}",
+            f"ivi_sa={workspace['ivi_sa']}",
+            "--checkpoint",
+            str(workspace["pca_sa"]),
+            "--ivi",
+            str(workspace["ivi"]),
+            "--dataset",
+            str(workspace["data"]),
+            "--delta",
+            "0..1:5",
+            "--queries",
+            "6",
+            "--seed",
+            "3",
+            "--waypoints",
+            "8",
+            "--bootstrap",
+            "50",
+            "--plot-queries",
+            "2",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0, capsys.readouterr().err
+    metrics = strict_json(out / "metrics.json")
+    assert set(metrics["methods"]) == {"momo", "ivi_sa", "pca_sa", "ivi"}
+    proto = metrics["protocol"]
+    assert proto["deltas"] == pytest.approx([0, 0.25, 0.5, 0.75, 1]) and proto["n_waypoints"] == 8
+    assert proto["queries"] == 6 and proto["map"] == MAP
+    for name, m in metrics["methods"].items():
+        seed0 = m["seeds"][0]
+        assert len(seed0["cost_by_delta"]) == 5
+        assert set(metrics["table"][name]) >= {"delta_c", "spearman_rho", "r_norm", "sse_ratio"}
+        assert m["loaded"][0]["dataset_hash_match"] is True
+    # IvI is preference-agnostic: identical plans at every Δ, ΔC = 0, ρ undefined; its SSE ratio is 1.
+    ivi = metrics["methods"]["ivi"]["seeds"][0]
+    assert ivi["delta_c"] == 0.0 and ivi["spearman_rho"] is None and ivi["sse_ratio"] == pytest.approx(1.0)
+
+    plans = np.load(out / "plans.npz")
+    assert plans["momo/seed0/plans"].shape == (6, 5, 8, 4)
+    from momo_rl.envs.costs import risk_cost
+    from momo_rl.envs.maps import load_map
+
+    recomputed = np.asarray(risk_cost(plans["momo/seed0/plans"][..., :2], load_map(MAP))).sum(-1)
+    np.testing.assert_allclose(plans["momo/seed0/costs"], recomputed)
+    mean_at_0 = metrics["methods"]["momo"]["seeds"][0]["cost_by_delta"]["0"]["mean"]
+    assert mean_at_0 == pytest.approx(recomputed[:, 0].mean())
+    # Decoded waypoints are held-out states: every one of them is a row of the support.
+    held = load_dataset(workspace["data"], "held").td["observation"].numpy()
+    rows = {tuple(r) for r in held}
+    for name in ("momo", "ivi_sa", "pca_sa", "ivi"):
+        assert all(tuple(w) in rows for w in plans[f"{name}/seed0/plans"].reshape(-1, 4)), name
+    for png in (
+        "plans_momo.png",
+        "plans_ivi_sa.png",
+        "plans_pca_sa.png",
+        "cost_vs_delta.png",
+        "sse_ratio.png",
+    ):
+        assert (out / png).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n", png
+    assert "momo:" in capsys.readouterr().out
+
+
+def test_a_repeated_name_is_several_seeds(workspace) -> None:
+    out = workspace["root"] / "seeds"
+    rc = main(
+        [
+            "--checkpoints",
+            f"momo={workspace['momo']}",
+            f"momo={workspace['momo']}",
+            "--dataset",
+            str(workspace["data"]),
+            "--delta",
+            "0,0.5,1",
+            "--queries",
+            "4",
+            "--waypoints",
+            "6",
+            "--bootstrap",
+            "20",
+            "--plot-queries",
+            "0",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 0
+    momo = strict_json(out / "metrics.json")["methods"]["momo"]
+    assert momo["summary"]["seeds"] == 2 and len(momo["seeds"]) == 2
+    assert momo["seeds"][0]["delta_c"] == momo["seeds"][1]["delta_c"]  # same weights, same queries
+    assert "sse_ratio" not in momo["summary"]  # no --ivi given
+
+
+@pytest.mark.parametrize(
+    "extra, message",
+    [
+        (["--checkpoint", "{other_env}"], "does not match the dataset: data.map='contour'"),
+        (["--checkpoint", "{anonymous}"], "records no map/env name"),
+        (["--checkpoint", "{root}/missing.pt"], "checkpoint not found"),
+        (["--checkpoint", "{root}/garbage.pt"], "not a momo-rl checkpoint"),
+        (["--checkpoint", "{momo}", "--delta", "0..1.5"], "must lie in \\[0, 1\\]"),
+        (["--checkpoint", "{momo}", "--delta", "nan"], "must lie in \\[0, 1\\]"),
+        (["--ivi", "{momo}"], "not 'ivi'"),
+        (["--checkpoints", "momo:{momo}"], "name=PATH"),
+        (["--checkpoint", "{momo}", "--queries", "0"], "--queries must be >= 1"),
+        ([], "at least one checkpoint"),
+        (["--checkpoint", "{momo}", "--map", "contour"], "not the dataset's map"),
+    ],
+)
+def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
+    (workspace["root"] / "garbage.pt").write_bytes(b"not a checkpoint")
+    args = [a.format(**{k: str(v) for k, v in workspace.items()}) for a in extra]
+    out = workspace["root"] / "bad"
+    rc = main(
+        [
+            *args,
+            "--dataset",
+            str(workspace["data"]),
+            "--queries" if "--queries" not in args else "--seed",
+            "3" if "--queries" not in args else "0",
+            "--bootstrap",
+            "10",
+            "--out",
+            str(out),
+        ]
+    )
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert err.startswith("evaluate: error:") and len(err.strip().splitlines()) == 1
+    import re
+
+    assert re.search(message, err), err
+    assert not out.exists()  # nothing half-written
+
+
+def test_existing_output_and_missing_dataset_are_refused(workspace, capsys) -> None:
+    out = workspace["root"] / "exists"
+    out.mkdir()
+    base = ["--checkpoint", str(workspace["momo"]), "--queries", "2", "--bootstrap", "10"]
+    assert main([*base, "--dataset", str(workspace["data"]), "--out", str(out)]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert main([*base, "--dataset", str(workspace["root"] / "nope"), "--out", str(out / "x")]) == 2
+    assert "--dataset" in capsys.readouterr().err
+    assert (
+        main(
+            [
+                *base,
+                "--dataset",
+                str(workspace["data"]),
+                "--out",
+                str(out),
+                "--overwrite",
+                "--delta",
+                "0.5",
+                "--plot-queries",
+                "1",
+            ]
+        )
+        == 0
+    )
+    m = strict_json(out / "metrics.json")["methods"]["momo"]["seeds"][0]
+    assert m["spearman_rho"] is None and any("single" in n for n in m["notes"])
+    assert not math.isnan(m["sse"])
