@@ -208,8 +208,10 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     dual = NormConstraint(cfg.model.norm_target, cfg.loss.dual_init, device=device)
     kind = cfg.model.kind
     uses_dual = kind in ("momo", "ivi", "ivi_sa")
-    params = list(model.parameters()) + (list(dual.parameters()) if uses_dual else [])
-    optimizer = torch.optim.Adam(params, lr=cfg.lr) if params else None
+    groups = [{"params": list(model.parameters())}]
+    if uses_dual:
+        groups.append({"params": list(dual.parameters()), "lr": cfg.loss.dual_lr or cfg.lr})
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr) if model.trainable else None
     clipped = list(model.parameters()) + (list(dual.parameters()) if cfg.clip_dual and uses_dual else [])
     if kind == "vip_sa":
         sampler = VIPSampler(dataset, cfg.batch_size, device, cfg.seed)

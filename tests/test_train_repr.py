@@ -166,3 +166,39 @@ def test_command_line_entry_point(datasets, tmp_path):
     assert done.returncode == 0, done.stderr
     assert load_checkpoint(out).step == 3
     assert load_checkpoint(out).config["batch_size"] == 8  # the override beat the recipe's 128
+
+
+@pytest.fixture(scope="module")
+def point_dataset(tmp_path_factory):
+    out = tmp_path_factory.mktemp("point") / "four_obstacles_tiny"
+    cmd = [sys.executable, str(ROOT / "datasets" / "generate.py"), "--config",
+           str(ROOT / "configs" / "datasets" / "four_obstacles_tiny.yaml"), f"out={out}"]
+    done = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True)
+    assert done.returncode == 0, done.stderr[-2000:]
+    return out
+
+
+def _metrics(run_dir):
+    with (run_dir / "metrics.csv").open() as f:
+        return [{k: float(v) for k, v in r.items()} for r in csv.DictReader(f)]
+
+
+def test_norm_constraint_on_a_point_dataset(point_dataset, tmp_path):
+    """(1/d_z)E‖ψ‖² ends within ±25 % of c, and λ moves the right way on each side of the constraint.
+
+    Short runs: the dual learns at loss.dual_lr = 0.03 (the paper's 3e-4 needs ~10⁴ steps to move λ by e)."""
+    fast = ["loss.dual_lr=0.03", "lr=1e-3", "model.width=32", "model.film_width=32", "log_every=100"]
+    run = train_repr.main(_cfg(point_dataset, tmp_path / "momo", "model.kind=momo", "steps=500",
+                               "batch_size=32", *fast))
+    rows = _metrics(run)
+    c = 10.0
+    assert abs(rows[-1]["l2"] - c) < 0.25 * c, rows[-1]
+    assert max(r["l2"] for r in rows) > c  # the encoder's norm overshot the target ...
+    assert rows[-1]["multiplier"] > 1e-3  # ... so λ rose from its initial value
+    # a slack constraint (c far above what the encoder reaches) lowers λ at every logged step
+    run = train_repr.main(_cfg(point_dataset, tmp_path / "slack", "model.kind=ivi", "steps=300",
+                               "batch_size=32", "model.norm_target=1000", *fast))
+    rows = _metrics(run)
+    assert all(r["l2"] < 1000 for r in rows)
+    lam = [r["multiplier"] for r in rows]
+    assert lam[0] < 1e-3 and all(b < a for a, b in zip(lam, lam[1:]))

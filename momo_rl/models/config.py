@@ -59,6 +59,7 @@ class LossConfig:
     negatives_group: int = 0
     bf16: bool = False
     dual_init: float = 1e-3  # initial norm-constraint multiplier λ
+    dual_lr: float = 0.0  # Adam learning rate of log λ (0: the model's learning rate, as in the paper)
     vip_gamma: float = 0.98  # VIP-SA discount
     vip_eps: float = 1e-6  # VIP-SA: the ε inside log(ε + mean exp(·))
 
@@ -70,5 +71,7 @@ class LossConfig:
             raise ValueError(f"loss.negatives_group must be >= 0, got {self.negatives_group}")
         if not self.dual_init > 0:
             raise ValueError(f"loss.dual_init must be > 0, got {self.dual_init}")
+        if self.dual_lr < 0:
+            raise ValueError(f"loss.dual_lr must be >= 0, got {self.dual_lr}")
         if not 0 < self.vip_gamma < 1:
             raise ValueError(f"loss.vip_gamma must be in (0, 1), got {self.vip_gamma}")
