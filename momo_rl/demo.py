@@ -1,0 +1,335 @@
+"""The main job, small, end to end on the four-obstacle map: data → representation → tracker → evaluation.
+
+    python -m momo_rl.demo                 # pretrained checkpoints when shipped, else trains small ones
+    python -m momo_rl.demo --retrain       # everything from scratch (the small recipe: ≤ 15 min on 2 cores)
+    python -m momo_rl.demo --overwrite     # replace an earlier runs/demo
+
+Steps, each by the project's own entry point (the same code as the command lines):
+
+1. dataset: ``datasets/generate.py`` with ``configs/datasets/four_obstacles_tiny.yaml`` (+ the recipe's
+   overrides) into ``runs/demo/data`` (seconds);
+2. representation: ``train_repr.py`` (MoMo, ``configs/repr/four_obstacles.yaml`` + overrides) into
+   ``runs/demo/repr/momo``;
+3. tracker: ``train_tracker.py`` (goal-conditioned SAC, ``configs/tracker/point.yaml`` + overrides) into
+   ``runs/demo/tracker``;
+4. ``evaluate --closed-loop`` (open loop when ``momo_rl.evaluation.closed_loop`` is not installed) into
+   ``runs/demo/eval``: ``metrics.json``, ``plans.npz``, the PNG plots; then ``runs/demo/summary.json``.
+
+Pretrained checkpoints live in ``checkpoints/point/four_obstacles/``: ``momo.pt`` (a train_repr
+checkpoint), ``tracker.pt`` (a train_tracker ``tracker.pt``) and, optionally, ``dataset.yaml``: the
+``datasets/generate.py`` config of the data ``momo.pt`` was trained on (default: the demo's own dataset
+recipe). Generation is deterministic, so the demo regenerates that dataset and uses ``momo.pt`` only when
+the content hash matches the one stored in the checkpoint; otherwise, or when a file is missing, it says
+so and trains a small one. Nothing is written outside the output folder; an existing output folder is
+refused unless ``--overwrite``, and only a folder this demo made (it holds ``demo.json``) is replaced.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import shutil
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+from momo_rl.config import CONFIG_DIR, REPO_ROOT, load_config
+from momo_rl.io import ExistsError, atomic_write_json
+
+MAP = "four_obstacles"
+DEFAULT_OUT = REPO_ROOT / "runs" / "demo"
+PRETRAINED_DIR = REPO_ROOT / "checkpoints" / "point" / MAP
+MARKER = "demo.json"
+DATASET_CONFIG = CONFIG_DIR / "datasets" / f"{MAP}_tiny.yaml"
+REPR_CONFIG = CONFIG_DIR / "repr" / f"{MAP}.yaml"
+TRACKER_CONFIG = CONFIG_DIR / "tracker" / "point.yaml"
+
+
+@dataclass(frozen=True)
+class DemoRecipe:
+    """Overrides (``key=value``, as on the command lines) on the committed configs, and evaluation sizes."""
+
+    dataset: tuple[str, ...]
+    representation: tuple[str, ...]
+    tracker: tuple[str, ...]
+    queries: int
+    deltas: str
+    bootstrap: int
+    plot_queries: int
+
+
+RECIPES: dict[str, DemoRecipe] = {
+    # ≤ 15 min on 2 quiet cores: 1,500 trajectories (~360k transitions, 150 held out), 3k MoMo steps at
+    # batch 128 (the throwaway prototype modulated from ~5k), a tracker stopped at 95 % success.
+    "small": DemoRecipe(
+        dataset=("collect.n_trajectories=1500", "collect.n_agents=256"),
+        representation=("steps=3000", "batch_size=128", "checkpoint_every=1000", "threads=2"),
+        tracker=("steps=30000", "target_success=0.95", "eval_every=5000", "eval_episodes=128", "threads=2"),
+        queries=50,
+        deltas="0..1",
+        bootstrap=1000,
+        plot_queries=4,
+    ),
+    # Seconds: exercises every step (the tests); the numbers it prints mean nothing.
+    "tiny": DemoRecipe(
+        dataset=("collect.n_trajectories=120", "collect.n_agents=120"),
+        representation=("steps=50", "batch_size=64", "model.width=32", "model.n_blocks=1",
+                        "model.film_width=32", "model.film_layers=1", "model.lowrank_width=16",
+                        "checkpoint_every=50", "log_every=25", "threads=1"),
+        tracker=("steps=400", "num_envs=8", "frames_per_batch=200", "init_random_frames=200",
+                 "eval_every=400", "eval_episodes=8", "checkpoint_every=400", "log_every=200",
+                 "sac.hidden=32", "sac.batch_size=64", "threads=1"),
+        queries=3,
+        deltas="0..1:3",
+        bootstrap=50,
+        plot_queries=1,
+    ),
+}
+
+
+class DemoError(RuntimeError):
+    """A demo step that cannot go on (refused output folder, a failing evaluation)."""
+
+
+def _script(relative: str) -> ModuleType:
+    """Import a repo-root script (train_repr.py, train_tracker.py, datasets/generate.py) as a module."""
+    path = REPO_ROOT / relative
+    if not path.exists():
+        raise DemoError(f"{path} is missing: the demo runs the project's own entry points")
+    name = "_momo_demo_" + relative.replace("/", "_").removesuffix(".py")
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def closed_loop_available() -> bool:
+    return importlib.util.find_spec("momo_rl.evaluation.closed_loop") is not None
+
+
+def prepare_out_dir(out: Path, overwrite: bool) -> None:
+    """Refuse an existing folder unless ``overwrite``; even then replace only a folder the demo made."""
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise ExistsError(f"{out} already exists: pass --overwrite to replace it")
+        if not (out / MARKER).exists():
+            raise ExistsError(f"{out} was not made by the demo (no {MARKER}); refusing to delete it")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+
+
+def make_dataset(out: Path, config: Path, overrides: Sequence[str], progress: bool) -> Path:
+    generate = _script("datasets/generate.py")
+    cfg = load_config(generate.GenerateConfig, [config], [*overrides, f"out={out}"])
+    return generate.generate(cfg, show_progress=progress)
+
+
+def train_representation(dataset: Path, out: Path, overrides: Sequence[str], progress: bool) -> Path:
+    train_repr = _script("train_repr.py")
+    cfg = load_config(train_repr.Config, [REPR_CONFIG],
+                      ["model.kind=momo", *overrides, f"dataset={dataset}", f"out_dir={out}",
+                       f"progress={str(progress).lower()}"])
+    return train_repr.main(cfg)
+
+
+def train_tracker(out: Path, overrides: Sequence[str]) -> Path:
+    trainer = _script("train_tracker.py")
+    trainer.main(["--config", str(TRACKER_CONFIG), f"env.map={MAP}", *overrides, f"out={out}"])
+    return out / "tracker.pt"
+
+
+def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | None, str]:
+    """``(checkpoint, why)``: the shipped MoMo checkpoint when it was trained on exactly ``dataset``."""
+    from momo_rl.checkpoint import CheckpointError, load_checkpoint
+    from momo_rl.data.dataset import load_dataset
+
+    path = pretrained / "momo.pt"
+    if not path.exists():
+        return None, f"no pretrained representation at {path}"
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError as e:
+        return None, f"the pretrained representation cannot be used: {e}"
+    train_hash = load_dataset(dataset, "train", verify=False).content_hash
+    if ckpt.dataset_hash != train_hash:
+        return None, (f"{path} was trained on dataset {ckpt.dataset_hash}, not on the regenerated "
+                      f"{train_hash}")
+    return path, f"using the pretrained representation {path}"
+
+
+def run_evaluation(out: Path, dataset: Path, momo: Path, tracker: Path | None, recipe: DemoRecipe,
+                   threads: int | None) -> dict[str, Any]:
+    from momo_rl.evaluation import cli
+
+    argv = ["--checkpoints", f"momo={momo}", "--dataset", str(dataset), "--delta", recipe.deltas,
+            "--queries", str(recipe.queries), "--seed", "0", "--bootstrap", str(recipe.bootstrap),
+            "--plot-queries", str(recipe.plot_queries), "--out", str(out)]
+    if threads:
+        argv += ["--threads", str(threads)]
+    if tracker is not None:
+        argv += ["--closed-loop", "--tracker", f"sac={tracker}"]
+    print("evaluate " + " ".join(argv))
+    if cli.main(argv) != 0:
+        raise DemoError(f"evaluate failed (see above); arguments: {' '.join(argv)}")
+    return json.loads((out / "metrics.json").read_text())
+
+
+def summarize(metrics: dict[str, Any], method: str = "momo") -> dict[str, Any]:
+    """The demo's headline numbers: open-loop ΔC, ρ, R_norm and plan cost per Δ; closed-loop realised
+    CVaR and success per Δ, Spearman(Δ, CVaR), Spearman(Δ, steps) per tracker."""
+    entry = metrics["methods"][method]
+    seed = entry["seeds"][0]
+    out: dict[str, Any] = {
+        "open_loop": {
+            **{k: entry["summary"].get(k) for k in ("delta_c", "spearman_rho", "r_norm")},
+            "plan_cost_by_delta": {k: v["mean"] for k, v in seed["cost_by_delta"].items()},
+        },
+        "closed_loop": None,
+    }
+    closed = (metrics.get("closed_loop") or {}).get("methods", {}).get(method)
+    if closed:
+        out["closed_loop"] = {
+            tracker: {
+                "realized_cvar_by_delta": {k: v["mean"] for k, v in s["realized_cvar"]["by_delta"].items()},
+                "success_by_delta": {k: v["rate"] for k, v in s["success_by_delta"].items()},
+                "spearman_delta_cvar": s.get("spearman_delta_cvar"),
+                "spearman_delta_steps": s.get("spearman_delta_steps"),
+                "min_success": s.get("min_success"),
+            }
+            for tracker, s in closed.items()
+        }
+    return out
+
+
+def _f(x: float | None) -> str:
+    return "nan" if x is None else f"{x:.3g}"
+
+
+def format_summary(summary: dict[str, Any]) -> str:
+    ol = summary["open_loop"]
+    lines = [
+        f"open loop (MoMo): ΔC={_f(ol['delta_c'])}  ρ={_f(ol['spearman_rho'])}  R_norm={_f(ol['r_norm'])}",
+        "  plan cost by Δ: " + "  ".join(f"{k}:{_f(v)}" for k, v in ol["plan_cost_by_delta"].items()),
+    ]
+    if summary["closed_loop"] is None:
+        lines.append("closed loop: not run (momo_rl.evaluation.closed_loop is not available yet)")
+        return "\n".join(lines)
+    for tracker, s in summary["closed_loop"].items():
+        lines.append(f"closed loop, tracker {tracker}: "
+                     f"Spearman(Δ, realised CVaR)={_f(s['spearman_delta_cvar'])}  "
+                     f"Spearman(Δ, steps)={_f(s['spearman_delta_steps'])}  "
+                     f"min success={_f(s['min_success'])}")
+        per_delta = (f"{k}: {_f(c)}/{_f(s['success_by_delta'].get(k))}"
+                     for k, c in s["realized_cvar_by_delta"].items())
+        lines.append("  Δ: realised CVaR / success  " + "  ".join(per_delta))
+    return "\n".join(lines)
+
+
+def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", retrain: bool = False,
+             overwrite: bool = False, pretrained: str | Path = PRETRAINED_DIR, progress: bool = True,
+             threads: int | None = None) -> dict[str, Any]:
+    """Run the whole demo into ``out``; returns the summary (also written to ``out/summary.json``)."""
+    recipe_name = recipe if isinstance(recipe, str) else "custom"
+    if isinstance(recipe, str):
+        if recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {recipe!r}: choose one of {sorted(RECIPES)}")
+        recipe = RECIPES[recipe]
+    out, pretrained = Path(out), Path(pretrained)
+    prepare_out_dir(out, overwrite)
+    t0 = time.perf_counter()
+    timings: dict[str, float] = {}
+    log: dict[str, Any] = {"recipe": recipe_name, "retrain": retrain, "steps": [], "started": time.time()}
+    atomic_write_json(out / MARKER, log)
+
+    def note(message: str) -> None:
+        print(f"[demo] {message}", flush=True)
+        log["steps"].append(message)
+        atomic_write_json(out / MARKER, log)
+
+    def lap(name: str, since: float) -> None:
+        timings[name] = round(time.perf_counter() - since, 1)
+
+    # -- 1. dataset (the one the pretrained representation was trained on, when it says which)
+    dataset_config = pretrained / "dataset.yaml"
+    use_pretrained = not retrain and (pretrained / "momo.pt").exists()
+    t = time.perf_counter()
+    if use_pretrained and dataset_config.exists():
+        note(f"dataset: {dataset_config} → {out / 'data'}")
+        dataset = make_dataset(out / "data", dataset_config, (), progress)
+    else:
+        note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(recipe.dataset)} → {out / 'data'}")
+        dataset = make_dataset(out / "data", DATASET_CONFIG, recipe.dataset, progress)
+    lap("dataset_s", t)
+
+    # -- 2. representation
+    t = time.perf_counter()
+    momo, why = (None, "--retrain") if retrain else pretrained_representation(dataset, pretrained)
+    if momo is None:
+        note(f"representation: training a small MoMo ({why}): {' '.join(recipe.representation)}")
+        momo = train_representation(dataset, out / "repr" / "momo", recipe.representation, progress)
+    else:
+        note(why)
+    lap("representation_s", t)
+
+    # -- 3. tracker (only worth training when closed-loop evaluation exists)
+    t = time.perf_counter()
+    tracker: Path | None = None
+    if not closed_loop_available():
+        note("closed-loop evaluation (momo_rl.evaluation.closed_loop) is not available yet: no tracker, "
+             "stopping after open loop")
+    elif not retrain and (pretrained / "tracker.pt").exists():
+        tracker = pretrained / "tracker.pt"
+        note(f"using the pretrained tracker {tracker}")
+    else:
+        reason = "--retrain" if retrain else f"no pretrained tracker at {pretrained / 'tracker.pt'}"
+        note(f"tracker: training a small SAC tracker ({reason}): {' '.join(recipe.tracker)}")
+        tracker = train_tracker(out / "tracker", recipe.tracker)
+    lap("tracker_s", t)
+
+    # -- 4. evaluation
+    t = time.perf_counter()
+    note("evaluation: " + ("closed loop (SAC and PD trackers) and open loop" if tracker else "open loop"))
+    metrics = run_evaluation(out / "eval", dataset, Path(momo), tracker, recipe, threads)
+    lap("evaluation_s", t)
+    timings["total_s"] = round(time.perf_counter() - t0, 1)
+
+    summary = {**summarize(metrics), "recipe": recipe_name, "representation": str(momo),
+               "tracker": None if tracker is None else str(tracker), "dataset": str(dataset),
+               "metrics": str(out / "eval" / "metrics.json"), "timings": timings}
+    atomic_write_json(out / "summary.json", summary)
+    note(f"done in {timings['total_s']} s; metrics and plots in {out / 'eval'}")
+    print(format_summary(summary))
+    return summary
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m momo_rl.demo", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", default=str(DEFAULT_OUT), help="output folder (default runs/demo)")
+    p.add_argument("--retrain", action="store_true", help="train everything from scratch (small recipe)")
+    p.add_argument("--overwrite", action="store_true", help="replace an earlier demo output folder")
+    p.add_argument("--recipe", choices=sorted(RECIPES), default="small",
+                   help="small (default, ≤ 15 min on 2 cores) or tiny (seconds, for tests)")
+    p.add_argument("--pretrained", default=str(PRETRAINED_DIR), help="folder of shipped checkpoints")
+    p.add_argument("--threads", type=int, default=None, help="torch CPU threads for the evaluation")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars")
+    args = p.parse_args(argv)
+    try:
+        run_demo(args.out, args.recipe, retrain=args.retrain, overwrite=args.overwrite,
+                 pretrained=args.pretrained, progress=not args.no_progress, threads=args.threads)
+    except (ExistsError, DemoError) as e:
+        print(f"demo: error: {e}", file=sys.stderr)
+        return 2
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
