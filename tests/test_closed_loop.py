@@ -1,0 +1,158 @@
+"""Closed-loop rollouts: the PD tracker follows hand-made plans through the real Point env."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from torchrl.envs import TransformedEnv
+
+from momo_rl.checkpoint import CheckpointError, save_checkpoint
+from momo_rl.config import to_dict
+from momo_rl.data.cvar import cvar
+from momo_rl.envs.costs import risk_cost
+from momo_rl.envs.maps import load_map
+from momo_rl.evaluation.closed_loop import (
+    ClosedLoopConfig,
+    PDTracker,
+    Rollouts,
+    WaypointFollower,
+    make_tracker,
+    roll_out,
+    summarize_closed_loop,
+)
+from policies.goal_env import GoalEnvConfig, make_goal_env
+from policies.sac import TRACKER_KIND, SACConfig, TrackerConfig, make_actor
+
+# A 6 m x 6 m room (cell 0.5 m) with one 1 m x 1 m block in the middle, centred on the origin.
+ROOM = """\
+name: test_room
+cell_size: 0.5
+theta: 0.75
+cost: proximity
+grid:
+  - "##############"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "#.....##.....#"
+  - "#.....##.....#"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "#............#"
+  - "##############"
+"""
+START, GOAL = (-2.25, 0.0), (2.25, 0.0)
+HUG = [(-1.0, 0.75), (0.0, 0.75), (1.0, 0.75)]  # 0.25 m above the block
+CLEAR = [(-1.5, 1.75), (0.0, 2.0), (1.5, 1.75)]  # > 1 m from the block and from the walls
+
+
+@pytest.fixture(scope="module")
+def room(tmp_path_factory) -> GoalEnvConfig:
+    path = tmp_path_factory.mktemp("maps") / "test_room.yaml"
+    path.write_text(ROOM)
+    return GoalEnvConfig(map=str(path))
+
+
+def plans(*waypoints):
+    b = len(waypoints)
+    return (torch.tensor([START] * b), torch.tensor(waypoints, dtype=torch.float32), torch.tensor([GOAL] * b))
+
+
+def test_pd_follows_waypoints_in_order_to_the_goal(room):
+    cfg = ClosedLoopConfig(switch_radius=0.2, goal_radius=0.2, max_steps=600)
+    r = roll_out(PDTracker(), room, *plans(HUG, CLEAR), cfg=cfg)
+    assert r.success.all()
+    assert (r.steps < cfg.max_steps).all()
+    for b in range(2):
+        n = int(r.steps[b])
+        idx = r.waypoint_index[b, :n]
+        assert (idx[1:] >= idx[:-1]).all() and int(idx[-1]) == 3  # in order, then heading for the goal
+        assert (r.positions[b, n] - torch.tensor(GOAL)).norm() <= cfg.goal_radius
+        wps = torch.tensor([HUG, CLEAR][b])
+        closest = (r.positions[b, : n + 1, None] - wps[None]).norm(dim=-1).min(0).values
+        assert (closest <= cfg.switch_radius + 1e-6).all()  # every waypoint was visited (not skipped)
+
+
+def test_costs_are_the_env_costs_and_hugging_costs_more(room):
+    r = roll_out(PDTracker(), room, *plans(HUG, CLEAR), cfg=ClosedLoopConfig(max_steps=600))
+    grid_map = load_map(room.map)
+    for b in range(2):
+        n = int(r.steps[b])
+        expect = risk_cost(r.positions[b, 1 : n + 1].double(), grid_map).float()
+        torch.testing.assert_close(r.costs[b, :n], expect, atol=1e-5, rtol=1e-4)
+        torch.testing.assert_close(r.cvar[b], cvar(r.costs[b, :n], 0.9))
+        torch.testing.assert_close(r.total_cost[b], r.costs[b, :n].sum())
+    assert r.cvar[0] > r.cvar[1] + 0.1  # the plan that hugs the block is riskier in the tail
+    assert r.total_cost[0] > r.total_cost[1]
+
+
+def test_step_budget_moves_past_an_unreachable_waypoint(room):
+    # The second waypoint sits inside the block: only the step budget gets the agent past it.
+    cfg = ClosedLoopConfig(waypoint_steps=40, max_steps=600)
+    r = roll_out(PDTracker(), room, *plans([(-1.0, 1.0), (0.0, 0.0), (1.0, 1.0)]), cfg=cfg)
+    assert bool(r.success[0])
+    stuck = (r.waypoint_index[0] == 1).sum()
+    assert stuck == cfg.waypoint_steps
+
+
+def test_follower_composes_with_torchrl_rollout(room):
+    start, waypoints, goal = plans(CLEAR)
+    base = make_goal_env(room, 1, sample_goals=False)
+    env = TransformedEnv(base, WaypointFollower(waypoints, goal, 0.25, 100, 0.25))
+    from tensordict import TensorDict
+
+    td = env.rollout(600, PDTracker(), break_when_any_done=True, auto_reset=False,
+                     tensordict=env.reset(TensorDict({"start": start}, batch_size=[1])))
+    assert bool(td[0, -1]["next", "terminated"])
+    assert (td["next", "waypoint_index"][0, -1] == 3).all()
+
+
+def test_summary_ranks_and_success_per_delta():
+    q, deltas = 5, [0.0, 0.5, 1.0]
+    k = len(deltas)
+    d = torch.tensor(deltas).repeat(q)  # query-major layout
+    noise = torch.rand(q * k) * 0.01
+    n = q * k
+    r = Rollouts(positions=torch.zeros(n, 2, 2), costs=torch.zeros(n, 1),
+                 contact=torch.zeros(n, 1, dtype=torch.bool),
+                 waypoint_index=torch.zeros(n, 1, dtype=torch.long), steps=(300 - 100 * d).long(),
+                 success=d > 0.25, cvar=0.2 + 0.5 * d + noise, total_cost=10 * d,
+                 contact_steps=torch.zeros(n), wall_s=0.0)
+    s = summarize_closed_loop(r, q, deltas, n_boot=200)
+    assert s["spearman_delta_cvar"] == pytest.approx(1.0)
+    assert s["spearman_delta_steps"] == pytest.approx(-1.0)
+    assert s["success_by_delta"]["0"]["rate"] == 0.0 and s["success_by_delta"]["1"]["rate"] == 1.0
+    assert s["min_success"] == 0.0
+    lo, hi = s["realized_cvar"]["by_delta"]["0.5"]["mean_ci"]
+    assert lo <= s["realized_cvar"]["by_delta"]["0.5"]["mean"] <= hi
+    with pytest.raises(ValueError, match="queries"):
+        summarize_closed_loop(r, q + 1, deltas)
+
+
+def test_tracker_for_another_env_is_refused(tmp_path):
+    cfg = TrackerConfig(env=GoalEnvConfig(map="four_obstacles"), sac=SACConfig(hidden=16, depth=1))
+    actor = make_actor(4, 2, cfg.env.goal_index, cfg.sac)
+    path = save_checkpoint(tmp_path / "tracker.pt", kind=TRACKER_KIND, step=0, config=to_dict(cfg),
+                           state={"actor": actor}, extra={"dims": {"obs_dim": 4, "action_dim": 2}})
+    assert make_tracker(str(path), GoalEnvConfig(map="four_obstacles")) is not None
+    with pytest.raises(CheckpointError, match="contour"):
+        make_tracker(str(path), GoalEnvConfig(map="contour"))
+    save_checkpoint(tmp_path / "other.pt", kind="representation", step=0, config={}, state={})
+    with pytest.raises(CheckpointError, match="not a 'sac_tracker'"):
+        make_tracker(str(tmp_path / "other.pt"), GoalEnvConfig())
+
+
+def test_bad_plans_are_rejected(room):
+    start, waypoints, goal = plans(CLEAR)
+    with pytest.raises(ValueError, match="NaN"):
+        roll_out(PDTracker(), room, start, waypoints * float("nan"), goal)
+    with pytest.raises(ValueError, match="do not fit"):
+        roll_out(PDTracker(), room, start, waypoints[0], goal)
+    with pytest.raises(ValueError, match="free cell"):
+        roll_out(PDTracker(), room, torch.tensor([[0.0, 0.0]]), waypoints, goal)
+    assert np.isfinite(ClosedLoopConfig().alpha)
