@@ -270,3 +270,34 @@ def test_existing_output_and_missing_dataset_are_refused(workspace, capsys) -> N
     m = strict_json(out / "metrics.json")["methods"]["momo"]["seeds"][0]
     assert m["spearman_rho"] is None and any("single" in n for n in m["notes"])
     assert not math.isnan(m["sse"])
+
+
+def test_closed_loop_flag_hands_the_open_loop_plans_to_the_tracker_hook(workspace) -> None:
+    out = workspace["root"] / "closed"
+    rc = main(
+        [
+            "--checkpoint",
+            str(workspace["momo"]),
+            "--dataset",
+            str(workspace["data"]),
+            "--delta",
+            "0,1",
+            "--queries",
+            "2",
+            "--waypoints",
+            "4",
+            "--bootstrap",
+            "10",
+            "--plot-queries",
+            "0",
+            "--out",
+            str(out),
+            "--closed-loop",
+            "--max-steps",
+            "150",
+        ]
+    )
+    assert rc == 0
+    closed = strict_json(out / "metrics.json")["closed_loop"]
+    assert closed["protocol"]["queries"] == 2 and closed["protocol"]["deltas"] == [0.0, 1.0]
+    assert "pd" in closed["methods"]["momo"]

@@ -103,7 +103,9 @@ def parse_named(items: Sequence[str]) -> list[tuple[str, str]]:
     return out
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(with_closed_loop: bool = False) -> argparse.ArgumentParser:
+    """The command's parser; the closed-loop module's own options only with ``with_closed_loop`` (its
+    import pulls in the simulator and TorchRL envs, seconds that a plain open-loop run need not pay)."""
     p = argparse.ArgumentParser(
         prog="evaluate",
         description="Open-loop planning metrics (ΔC, ρ, R_norm, waypoint SSE) and plots.",
@@ -156,11 +158,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--closed-loop",
         action="store_true",
-        help=f"also run closed-loop rollouts ({CLOSED_LOOP_MODULE}, the tracker work)",
+        help=f"also run closed-loop rollouts ({CLOSED_LOOP_MODULE}); `evaluate --closed-loop --help` "
+        "lists their options",
     )
-    closed_loop = _closed_loop_module()
-    if closed_loop is not None and hasattr(closed_loop, "add_arguments"):
-        closed_loop.add_arguments(p)
+    if with_closed_loop:
+        closed_loop = _closed_loop_module()
+        if closed_loop is not None and hasattr(closed_loop, "add_arguments"):
+            closed_loop.add_arguments(p)
     return p
 
 
@@ -498,7 +502,8 @@ def _jsonable(obj: Any) -> Any:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
+    argv = list(sys.argv[1:] if argv is None else argv)
+    args = build_parser(with_closed_loop="--closed-loop" in argv).parse_args(argv)
     try:
         metrics = run(args)
     except (EvaluationError, ExistsError) as e:
