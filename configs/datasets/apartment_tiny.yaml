@@ -6,7 +6,7 @@ alpha: 0.9
 scaler: quantile
 held_fraction: 0.1
 collect:
-  risk_weights: [0.0, 1.0, 4.0]
+  risk_weights: [0.0, 2.0, 10.0]
   n_trajectories: 240
   n_agents: 120
   max_steps: 1000
