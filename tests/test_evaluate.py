@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 from pathlib import Path
 
 import numpy as np
@@ -71,6 +72,12 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     return paths
 
 
+def cli(workspace: dict[str, Path], options: str, *extra: str) -> int:
+    """Run ``evaluate`` with ``options`` ({name} fills in a workspace path) plus ``extra`` arguments."""
+    paths = {k: str(v) for k, v in workspace.items()}
+    return main([a.format(**paths) for a in options.split()] + list(extra))
+
+
 def strict_json(path: Path) -> dict:
     def no_nan(token: str) -> float:
         raise AssertionError(f"metrics.json is not strict JSON: {token}")
@@ -103,32 +110,12 @@ def test_parse_deltas_forms_users_type() -> None:
 
 def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     out = workspace["root"] / "eval"
-    rc = main(
-        [
-            "--checkpoints",
-            f"momo={workspace['momo']}",
-            f"ivi_sa={workspace['ivi_sa']}",
-            "--checkpoint",
-            str(workspace["pca_sa"]),
-            "--ivi",
-            str(workspace["ivi"]),
-            "--dataset",
-            str(workspace["data"]),
-            "--delta",
-            "0..1:5",
-            "--queries",
-            "6",
-            "--seed",
-            "3",
-            "--waypoints",
-            "8",
-            "--bootstrap",
-            "50",
-            "--plot-queries",
-            "2",
-            "--out",
-            str(out),
-        ]
+    rc = cli(
+        workspace,
+        "--checkpoints momo={momo} ivi_sa={ivi_sa} --checkpoint {pca_sa} --ivi {ivi} --dataset {data} "
+        "--delta 0..1:5 --queries 6 --seed 3 --waypoints 8 --bootstrap 50 --plot-queries 2",
+        "--out",
+        str(out),
     )
     assert rc == 0, capsys.readouterr().err
     metrics = strict_json(out / "metrics.json")
@@ -172,29 +159,17 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
 
 def test_a_repeated_name_is_several_seeds(workspace) -> None:
     out = workspace["root"] / "seeds"
-    rc = main(
-        [
-            "--checkpoints",
-            f"momo={workspace['momo']}",
-            f"momo={workspace['momo']}",
-            "--dataset",
-            str(workspace["data"]),
-            "--delta",
-            "0,0.5,1",
-            "--queries",
-            "4",
-            "--waypoints",
-            "6",
-            "--bootstrap",
-            "20",
-            "--plot-queries",
-            "0",
-            "--out",
-            str(out),
-        ]
+    rc = cli(
+        workspace,
+        "--checkpoints momo={momo} momo={momo} --dataset {data} --delta 0,0.5,1 --queries 4 --waypoints 6 "
+        "--bootstrap 20 --plot-queries 0 --max-support 500",
+        "--out",
+        str(out),
     )
     assert rc == 0
-    momo = strict_json(out / "metrics.json")["methods"]["momo"]
+    metrics = strict_json(out / "metrics.json")
+    assert metrics["protocol"]["support"]["states"] == 500
+    momo = metrics["methods"]["momo"]
     assert momo["summary"]["seeds"] == 2 and len(momo["seeds"]) == 2
     assert momo["seeds"][0]["delta_c"] == momo["seeds"][1]["delta_c"]  # same weights, same queries
     assert "sse_ratio" not in momo["summary"]  # no --ivi given
@@ -203,41 +178,28 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
 @pytest.mark.parametrize(
     "extra, message",
     [
-        (["--checkpoint", "{other_env}"], "does not match the dataset: data.map='contour'"),
-        (["--checkpoint", "{anonymous}"], "records no map/env name"),
-        (["--checkpoint", "{root}/missing.pt"], "checkpoint not found"),
-        (["--checkpoint", "{root}/garbage.pt"], "not a momo-rl checkpoint"),
-        (["--checkpoint", "{momo}", "--delta", "0..1.5"], "must lie in \\[0, 1\\]"),
-        (["--checkpoint", "{momo}", "--delta", "nan"], "must lie in \\[0, 1\\]"),
-        (["--ivi", "{momo}"], "not 'ivi'"),
-        (["--checkpoints", "momo:{momo}"], "name=PATH"),
-        (["--checkpoint", "{momo}", "--queries", "0"], "--queries must be >= 1"),
-        ([], "at least one checkpoint"),
-        (["--checkpoint", "{momo}", "--map", "contour"], "not the dataset's map"),
+        ("--checkpoint {other_env}", "does not match the dataset: data.map='contour'"),
+        ("--checkpoint {anonymous}", "records no map/env name"),
+        ("--checkpoint {root}/missing.pt", "checkpoint not found"),
+        ("--checkpoint {root}/garbage.pt", "not a momo-rl checkpoint"),
+        ("--checkpoint {momo} --delta 0..1.5", "must lie in \\[0, 1\\]"),
+        ("--checkpoint {momo} --delta nan", "must lie in \\[0, 1\\]"),
+        ("--ivi {momo}", "not 'ivi'"),
+        ("--checkpoints momo:{momo}", "name=PATH"),
+        ("--checkpoint {momo} --queries 0", "--queries must be >= 1"),
+        ("--checkpoint {momo} --max-support 0", "--max-support must be >= 1"),
+        ("", "at least one checkpoint"),
+        ("--checkpoint {momo} --map contour", "not the dataset's map"),
     ],
 )
 def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
     (workspace["root"] / "garbage.pt").write_bytes(b"not a checkpoint")
-    args = [a.format(**{k: str(v) for k, v in workspace.items()}) for a in extra]
     out = workspace["root"] / "bad"
-    rc = main(
-        [
-            *args,
-            "--dataset",
-            str(workspace["data"]),
-            "--queries" if "--queries" not in args else "--seed",
-            "3" if "--queries" not in args else "0",
-            "--bootstrap",
-            "10",
-            "--out",
-            str(out),
-        ]
-    )
+    defaults = "" if "--queries" in extra else "--queries 3"
+    rc = cli(workspace, f"{extra} --dataset {{data}} {defaults} --bootstrap 10", "--out", str(out))
     assert rc == 2
     err = capsys.readouterr().err
     assert err.startswith("evaluate: error:") and len(err.strip().splitlines()) == 1
-    import re
-
     assert re.search(message, err), err
     assert not out.exists()  # nothing half-written
 
@@ -245,28 +207,15 @@ def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
 def test_existing_output_and_missing_dataset_are_refused(workspace, capsys) -> None:
     out = workspace["root"] / "exists"
     out.mkdir()
-    base = ["--checkpoint", str(workspace["momo"]), "--queries", "2", "--bootstrap", "10"]
-    assert main([*base, "--dataset", str(workspace["data"]), "--out", str(out)]) == 2
+    base = "--checkpoint {momo} --queries 2 --bootstrap 10"
+    assert cli(workspace, f"{base} --dataset {{data}}", "--out", str(out)) == 2
     assert "already exists" in capsys.readouterr().err
-    assert main([*base, "--dataset", str(workspace["root"] / "nope"), "--out", str(out / "x")]) == 2
+    assert cli(workspace, f"{base} --dataset {{root}}/nope", "--out", str(out / "x")) == 2
     assert "--dataset" in capsys.readouterr().err
-    assert (
-        main(
-            [
-                *base,
-                "--dataset",
-                str(workspace["data"]),
-                "--out",
-                str(out),
-                "--overwrite",
-                "--delta",
-                "0.5",
-                "--plot-queries",
-                "1",
-            ]
-        )
-        == 0
+    rc = cli(
+        workspace, f"{base} --dataset {{data}} --overwrite --delta 0.5 --plot-queries 1", "--out", str(out)
     )
+    assert rc == 0
     m = strict_json(out / "metrics.json")["methods"]["momo"]["seeds"][0]
     assert m["spearman_rho"] is None and any("single" in n for n in m["notes"])
     assert not math.isnan(m["sse"])
@@ -274,29 +223,8 @@ def test_existing_output_and_missing_dataset_are_refused(workspace, capsys) -> N
 
 def test_closed_loop_flag_hands_the_open_loop_plans_to_the_tracker_hook(workspace) -> None:
     out = workspace["root"] / "closed"
-    rc = main(
-        [
-            "--checkpoint",
-            str(workspace["momo"]),
-            "--dataset",
-            str(workspace["data"]),
-            "--delta",
-            "0,1",
-            "--queries",
-            "2",
-            "--waypoints",
-            "4",
-            "--bootstrap",
-            "10",
-            "--plot-queries",
-            "0",
-            "--out",
-            str(out),
-            "--closed-loop",
-            "--max-steps",
-            "150",
-        ]
-    )
+    options = "--checkpoint {momo} --dataset {data} --delta 0,1 --queries 2 --waypoints 4 --bootstrap 10"
+    rc = cli(workspace, f"{options} --plot-queries 0 --closed-loop --max-steps 150", "--out", str(out))
     assert rc == 0
     closed = strict_json(out / "metrics.json")["closed_loop"]
     assert closed["protocol"]["queries"] == 2 and closed["protocol"]["deltas"] == [0.0, 1.0]

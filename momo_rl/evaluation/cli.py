@@ -149,6 +149,13 @@ def build_parser(with_closed_loop: bool = False) -> argparse.ArgumentParser:
     p.add_argument("--waypoints", type=int, default=12, help="waypoints per plan (default 12, as the paper)")
     p.add_argument("--knn", type=int, default=1, help="decode each waypoint to the mean of its k nearest")
     p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
+    p.add_argument(
+        "--max-support",
+        type=int,
+        default=None,
+        metavar="N",
+        help="decode among a seeded random subset of N held-out states (default: all of them)",
+    )
     p.add_argument("--plot-queries", type=int, default=4, help="queries drawn in the plan plots")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
@@ -280,6 +287,8 @@ def _validate_args(args: argparse.Namespace) -> None:
         raise EvaluationError(
             "give at least one checkpoint: --checkpoint PATH, --checkpoints NAME=PATH or --ivi PATH"
         )
+    if args.max_support is not None and args.max_support < 1:
+        raise EvaluationError(f"--max-support must be >= 1, got {args.max_support}")
     for name in ("queries", "waypoints", "knn", "bootstrap"):
         if getattr(args, name) < 1:
             raise EvaluationError(f"--{name} must be >= 1, got {getattr(args, name)}")
@@ -355,6 +364,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         knn=args.knn,
         n_boot=args.bootstrap,
         seed=args.seed,
+        max_support=args.max_support,
         device=device,
     )
     for name, infos in loaded.items():
@@ -382,7 +392,12 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
             "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
             "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
-            "support": {"states": len(dataset), "trajectories": dataset.num_trajectories},
+            "support": {
+                "states": min(len(dataset), args.max_support or len(dataset)),
+                "held_out_states": len(dataset),
+                "held_out_trajectories": dataset.num_trajectories,
+                "subset": f"seeded random subset (seed {args.seed})" if args.max_support else "all",
+            },
             "sse_reference": [p for p, _ in ivi] or None,
             "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
             "machine": f"{platform.node()} {platform.machine()} {platform.processor() or ''}".strip(),

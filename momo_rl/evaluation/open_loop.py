@@ -50,6 +50,16 @@ def plan_on_grid(planner: MoMoPlanner, queries: QuerySet, deltas: Sequence[float
     return np.stack(plans, axis=1)
 
 
+def support_rows(size: int, max_support: int | None, seed: int) -> torch.Tensor:
+    """Rows of the held-out set used as the decoding support: all, or a seeded sorted random subset."""
+    if max_support is None or max_support >= size:
+        return torch.arange(size)
+    if max_support < 1:
+        raise ValueError(f"max_support must be >= 1, got {max_support}")
+    rng = np.random.default_rng(seed)
+    return torch.as_tensor(np.sort(rng.choice(size, size=max_support, replace=False)))
+
+
 def sse_targets(dataset: Any, queries: QuerySet, n: int) -> np.ndarray:
     """IvI protocol targets [Q, n, obs_dim]: τ[⌊k·len(τ)/(n+1)⌋] of each query's trajectory."""
     return np.stack(
@@ -71,16 +81,19 @@ def evaluate_open_loop(
     knn: int = 1,
     n_boot: int = 1000,
     seed: int = 0,
+    max_support: int | None = None,
     device: torch.device | str = "cpu",
 ) -> tuple[dict[str, Any], dict[str, list[MethodResult]]]:
     """Plans, costs and metrics for each method (a list of (source, representation) per training seed).
 
     dataset: the held-out split (the decoding support and the source of ``queries``). ``ivi``: IvI
     representations whose mean per-trajectory SSE is the reference of every method's ``sse_ratio``.
+    ``max_support``: decode among a seeded random subset of this many held-out states (all by default).
     Returns (metrics dict ready for metrics.json, raw results per method).
     """
-    support_obs = dataset.td["observation"].to(device, torch.float32)
-    support_delta = dataset.td["delta"].reshape(-1).to(device, torch.float32)
+    rows = support_rows(len(dataset), max_support, seed)
+    support_obs = dataset.td["observation"][rows].to(device, torch.float32)
+    support_delta = dataset.td["delta"][rows].reshape(-1).to(device, torch.float32)
     queries = queries.to(device)
     targets = sse_targets(dataset, queries, n_waypoints)
 
