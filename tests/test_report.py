@@ -104,3 +104,54 @@ def test_write_report_keeps_the_summary_schema_exact(metrics, tmp_path) -> None:
     assert "Point Apartment (paper: Point Habitat)" in paths["markdown"].read_text()
     with pytest.raises(ReportError, match="lacks"):
         write_report(tmp_path / "out2", {"contour": {"momo": {"delta_c": 1.0}}}, {})
+
+
+def load_reproduce_script():
+    import importlib.util
+
+    from momo_rl.config import REPO_ROOT
+
+    path = REPO_ROOT / "scripts" / "reproduce_point.py"
+    spec = importlib.util.spec_from_file_location("reproduce_point", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reproduce_dry_run_prints_commands_and_skips_finished_work(tmp_path, monkeypatch, capsys) -> None:
+    script = load_reproduce_script()
+    monkeypatch.chdir(tmp_path)
+    common = ["--maps", "four_obstacles", "--methods", "momo,pca_sa", "--seeds", "0,1", "--set", "steps=30",
+              "--dry-run"]
+    assert script.main(common) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 1 + 3 * 2 + 1  # data, (momo, pca_sa, ivi added as the reference) × 2 seeds, evaluate
+    assert all(line.startswith("[dry-run] ") for line in lines)
+    assert "configs/datasets/four_obstacles.yaml out=data/four_obstacles" in lines[0]
+    assert "model.kind=ivi seed=1" in "\n".join(lines) and "steps=30" in lines[1]
+    evaluate = lines[-1]
+    assert "--checkpoints momo=runs/point/four_obstacles/momo-s0" in evaluate
+    assert "--ivi runs/point/four_obstacles/ivi-s0 --ivi runs/point/four_obstacles/ivi-s1" in evaluate
+    assert not (tmp_path / "runs").exists() and not (tmp_path / "results").exists()  # nothing written
+
+    # A dataset, a finished, a partial and a PCA run on disk: skipped, resumed, skipped.
+    (tmp_path / "data" / "four_obstacles").mkdir(parents=True)
+    (tmp_path / "data" / "four_obstacles" / "meta.json").write_text("{}")
+    for run, step in (("momo-s0", 30), ("momo-s1", 10), ("pca_sa-s0", 0)):
+        ckpt = tmp_path / "runs" / "point" / "four_obstacles" / run / "checkpoints"
+        ckpt.mkdir(parents=True)
+        (ckpt / f"step_{step:09d}.pt").write_bytes(b"")
+    assert script.main(common) == 0
+    out = capsys.readouterr().out
+    assert "[skip: dataset exists]" in out and "[skip: trained (30 steps)]" in out
+    assert "[skip: trained (0 steps)]" in out  # PCA-SA is fitted once, whatever steps says
+    resumed = [line for line in out.splitlines() if "momo-s1" in line and "train_repr" in line]
+    assert resumed[0].startswith("[dry-run]") and resumed[0].endswith("resume=true")
+
+
+def test_reproduce_rejects_unknown_maps_and_methods() -> None:
+    script = load_reproduce_script()
+    with pytest.raises(SystemExit, match="unknown"):
+        script.parse_args(["--maps", "moon"])
+    with pytest.raises(SystemExit, match="unknown"):
+        script.parse_args(["--methods", "momo,dqn"])

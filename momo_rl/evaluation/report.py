@@ -118,7 +118,13 @@ def markdown_report(
     ]
     if provenance:
         grid = provenance.get("delta_grid")
-        facts = [f"{k}: {provenance[k]}" for k in ("seeds", "machine", "queries") if k in provenance]
+        facts = [f"{k}: {provenance[k]}" for k in ("seeds", "queries") if k in provenance]
+        machine = provenance.get("machine")
+        if isinstance(machine, Mapping):  # the fields a reader compares runs by
+            shown = {k: machine.get(k) for k in ("host", "cpu_count", "torch", "cuda", "git_commit")}
+            facts.append("machine: " + ", ".join(f"{k} {v}" for k, v in shown.items() if v is not None))
+        elif machine:
+            facts.append(f"machine: {machine}")
         if grid:
             facts.append(f"Δ grid: {grid}")
         if facts:

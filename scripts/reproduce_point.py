@@ -1,0 +1,269 @@
+"""Reproduce the paper's Point rows: data → train MoMo, IvI, IvI-SA, PCA-SA, VIP-SA → evaluate → report.
+
+    python scripts/reproduce_point.py                           # all three maps, all methods, seed 0
+    python scripts/reproduce_point.py --maps four_obstacles --seeds 0,1,2
+    python scripts/reproduce_point.py --dry-run                 # print the commands, run nothing
+
+For each map it runs the project's own command lines (each printed before it runs):
+
+1. ``datasets/generate.py --config configs/datasets/<map>.yaml`` when ``<data-dir>/<map>`` has no dataset
+   (``--dataset-size tiny``: ``<map>_tiny.yaml`` into ``<data-dir>/<map>_tiny``);
+2. ``train_repr.py --config configs/repr/<map>.yaml model.kind=<method> seed=<s>`` (the committed CPU
+   recipe; ``--repr-config`` adds files, e.g. ``configs/repr/gpu.yaml``, ``--set`` adds overrides) into
+   ``<runs-dir>/<map>/<method>-s<seed>``. IvI is always trained: it is the waypoint-SSE reference;
+3. ``evaluate`` (open loop; the same seeded queries and Δ grid for every method, ``--ivi`` the IvI runs)
+   into ``<runs-dir>/<map>/eval``.
+
+Resumable: a run whose latest checkpoint has reached its configured steps is not retrained (a partial one
+is resumed with ``resume=true``), and an evaluation is not redone while ``<runs-dir>/<map>/eval.json``
+records the same command and checkpoint files. Finally it writes, under ``--results``:
+
+- ``summary.json``: exactly ``{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}``;
+- ``provenance.json``: the commands, seeds, machine, steps and wall times (kept apart so the summary's
+  schema stays exact);
+- ``summary.md``: the table beside the paper's values (NOTES §4; the paper's Point Habitat = apartment);
+- ``<map>/metrics.json`` and ``<map>/*.png``: copies of evaluate's outputs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
+
+from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
+from momo_rl.config import CONFIG_DIR, load_config  # noqa: E402
+from momo_rl.evaluation.report import load_summary, write_report  # noqa: E402
+from momo_rl.io import atomic_write_json  # noqa: E402
+
+MAPS = ("four_obstacles", "contour", "apartment")
+METHODS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
+REFERENCE = "ivi"
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--maps", default=",".join(MAPS), help=f"comma-separated, from {','.join(MAPS)}")
+    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {','.join(METHODS)}")
+    p.add_argument("--data-dir", default="data")
+    p.add_argument("--runs-dir", default="runs/point")
+    p.add_argument("--results", default="results/point")
+    p.add_argument("--seeds", default="0", help="training seeds, comma-separated (e.g. 0,1,2)")
+    p.add_argument("--dataset-size", choices=("full", "tiny"), default="full",
+                   help="configs/datasets/<map>.yaml (full, default) or <map>_tiny.yaml")
+    p.add_argument("--repr-config", action="append", default=[], metavar="YAML",
+                   help="extra train_repr config after configs/repr/<map>.yaml (e.g. configs/repr/gpu.yaml)")
+    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="extra train_repr overrides for every run (e.g. steps=5000 device=cuda)")
+    p.add_argument("--delta", default="0..1", help="evaluate's Δ grid (default 0..1: 11 values)")
+    p.add_argument("--queries", type=int, default=100, help="evaluation queries per map (default 100)")
+    p.add_argument("--eval-seed", type=int, default=0, help="seed of the query set and bootstrap")
+    p.add_argument("--eval-args", default="", help="extra evaluate arguments, one shell-quoted string")
+    p.add_argument("--no-progress", action="store_true", help="no training progress bars")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+    args = p.parse_args(argv)
+    args.maps = _choices(args.maps, MAPS, "--maps")
+    args.methods = _choices(args.methods, METHODS, "--methods")
+    try:
+        args.seeds = sorted({int(s) for s in args.seeds.split(",") if s.strip()})
+    except ValueError:
+        p.error(f"--seeds must be comma-separated ints, got {args.seeds!r}")
+    if not args.seeds:
+        p.error("--seeds needs at least one seed")
+    if args.queries < 1:
+        p.error(f"--queries must be >= 1, got {args.queries}")
+    return args
+
+
+def _choices(text: str, allowed: Sequence[str], flag: str) -> list[str]:
+    items = [x.strip() for x in text.split(",") if x.strip()]
+    bad = [x for x in items if x not in allowed]
+    if bad or not items:
+        raise SystemExit(f"{flag}: unknown {bad or 'empty list'}; choose from {','.join(allowed)}")
+    return list(dict.fromkeys(items))
+
+
+def _rel(path: Path) -> str:
+    """A path as short as it can be from the working directory (readable commands)."""
+    return os.path.relpath(path) if Path(path).is_absolute() else str(path)
+
+
+class Pipeline:
+    """Runs (or, dry, prints) the commands and keeps the provenance."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.runs = Path(args.runs_dir)
+        self.log: list[dict[str, Any]] = []
+        self.timings_file = self.runs / "timings.json"
+        self.timings: dict[str, float] = (json.loads(self.timings_file.read_text())
+                                          if self.timings_file.exists() else {})
+
+    def command(self, argv: list[str], key: str, skip: str | None = None, resume: bool = False) -> None:
+        """Run ``argv``, or record it as skipped (``skip`` says why); ``key`` names it in timings.json."""
+        text = shlex.join(argv)
+        self.log.append({"command": text, "status": f"skipped: {skip}" if skip else
+                         ("resumed" if resume else "run")})
+        if skip:
+            print(f"[skip: {skip}] {text}", flush=True)
+            return
+        print(f"{'[dry-run] ' if self.args.dry_run else '$ '}{text}", flush=True)
+        if self.args.dry_run:
+            return
+        t0 = time.perf_counter()
+        subprocess.run(argv, check=True)
+        # Wall time of the step; a resumed run adds to the time its earlier part took.
+        earlier = self.timings.get(key, 0.0) if resume else 0.0
+        self.timings[key] = round(earlier + time.perf_counter() - t0, 1)
+        atomic_write_json(self.timings_file, self.timings)
+
+    # -- 1. data --------------------------------------------------------------------------------------
+    def dataset(self, map_name: str) -> Path:
+        suffix = "" if self.args.dataset_size == "full" else "_tiny"
+        path = Path(self.args.data_dir) / f"{map_name}{suffix}"
+        config = CONFIG_DIR / "datasets" / f"{map_name}{suffix}.yaml"
+        argv = [sys.executable, _rel(REPO_ROOT / "datasets" / "generate.py"), "--config", _rel(config),
+                f"out={path}"]
+        if (path / "meta.json").exists():
+            self.command(argv, f"{map_name}/dataset", "dataset exists")
+        elif path.exists() and any(path.iterdir()):
+            raise SystemExit(f"{path} exists but holds no dataset (no meta.json): move it away or pass "
+                             f"another --data-dir")
+        else:
+            self.command(argv, f"{map_name}/dataset")
+        return path
+
+    # -- 2. training ----------------------------------------------------------------------------------
+    def train(self, map_name: str, method: str, seed: int, dataset: Path) -> Path:
+        import train_repr
+
+        run_dir = self.runs / map_name / f"{method}-s{seed}"
+        files = [CONFIG_DIR / "repr" / f"{map_name}.yaml", *map(Path, self.args.repr_config)]
+        overrides = [f"model.kind={method}", f"seed={seed}", f"dataset={dataset}", f"out_dir={run_dir}",
+                     *self.args.set]
+        if self.args.no_progress:
+            overrides.append("progress=false")
+        steps = load_config(train_repr.Config, files, overrides).steps
+        argv = [sys.executable, _rel(REPO_ROOT / "train_repr.py")]
+        for f in files:
+            argv += ["--config", _rel(f)]
+        argv += overrides
+        found = list_checkpoints(run_dir) if run_dir.exists() else []
+        last = found[-1][0] if found else None
+        key = f"{map_name}/{method}-s{seed}"
+        if last is not None and (last >= steps or method == "pca_sa"):
+            self.command(argv, key, f"trained ({last} steps)")
+        elif last is not None:
+            self.command(argv + ["resume=true"], key, resume=True)
+        elif (run_dir / "config.json").exists():  # killed before its first checkpoint
+            self.command(argv + ["overwrite=true"], key)
+        else:
+            self.command(argv, key)
+        return run_dir
+
+    # -- 3. evaluation --------------------------------------------------------------------------------
+    def evaluate(self, map_name: str, dataset: Path, runs: dict[str, list[Path]]) -> Path:
+        out = self.runs / map_name / "eval"
+        argv = [sys.executable, "-m", "momo_rl.evaluation.cli"]
+        named = [f"{m}={_rel(r)}" for m, dirs in runs.items() if m != REFERENCE for r in dirs]
+        if named:
+            argv += ["--checkpoints", *named]
+        for r in runs[REFERENCE]:
+            argv += ["--ivi", _rel(r)]
+        argv += ["--dataset", str(dataset), "--delta", self.args.delta, "--queries", str(self.args.queries),
+                 "--seed", str(self.args.eval_seed), *shlex.split(self.args.eval_args), "--out", str(out)]
+        inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for d in runs.values()
+                                                          for r in d if r.exists())}
+        stamp = self.runs / map_name / "eval.json"
+        key = f"{map_name}/evaluate"
+        if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
+            self.command(argv, key, "evaluated with these checkpoints")
+            return out
+        self.command(argv + (["--overwrite"] if out.exists() else []), key)
+        if not self.args.dry_run:
+            atomic_write_json(stamp, inputs)
+        return out
+
+
+def machine() -> dict[str, Any]:
+    import torch
+
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
+                                check=True).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        commit = None
+    return {"host": platform.node(), "platform": platform.platform(), "cpu": platform.processor() or None,
+            "cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
+            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
+            "git_commit": commit}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(argv)
+    pipe = Pipeline(args)
+    methods = list(dict.fromkeys([*args.methods, REFERENCE]))  # IvI: the SSE reference
+    results = Path(args.results)
+    evaluated: dict[str, Path] = {}
+    trained: dict[str, dict[str, Path]] = {}
+    t0 = time.perf_counter()
+    for map_name in args.maps:
+        dataset = pipe.dataset(map_name)
+        runs = {m: [pipe.train(map_name, m, s, dataset) for s in args.seeds] for m in methods}
+        trained[map_name] = {f"{m}-s{s}": r for m, dirs in runs.items() for s, r in zip(args.seeds, dirs)}
+        evaluated[map_name] = pipe.evaluate(map_name, dataset, runs)
+    if args.dry_run:
+        return 0
+
+    summary: dict[str, Any] = {}
+    for map_name, eval_dir in evaluated.items():
+        summary[map_name] = {m: row for m, row in load_summary(eval_dir / "metrics.json").items()
+                             if m in methods}
+        copy = results / map_name
+        copy.mkdir(parents=True, exist_ok=True)
+        for f in [eval_dir / "metrics.json", *sorted(eval_dir.glob("*.png"))]:
+            shutil.copy2(f, copy / f.name)
+    steps = {map_name: {name: (list_checkpoints(r)[-1][0] if list_checkpoints(r) else None)
+                        for name, r in runs.items()} for map_name, runs in trained.items()}
+    protocol = json.loads((next(iter(evaluated.values())) / "metrics.json").read_text())["protocol"]
+    provenance = {
+        "command": shlex.join([sys.executable, *sys.argv]) if argv is None else shlex.join(["reproduce_point",
+                                                                                           *argv]),
+        "commands": pipe.log,
+        "seeds": args.seeds,
+        "eval_seed": args.eval_seed,
+        "queries": args.queries,
+        "delta_grid": f"{args.delta} ({len(protocol['deltas'])} values)",
+        "dataset_size": args.dataset_size,
+        "repr_configs": args.repr_config,
+        "repr_overrides": args.set,
+        "steps": steps,
+        "wall_s": pipe.timings,
+        "this_call_wall_s": round(time.perf_counter() - t0, 1),
+        "machine": machine(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
+        "summary_schema": "{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}, seed means",
+        "sse_reference": REFERENCE,
+        "runs_dir": str(pipe.runs),
+        "data_dir": args.data_dir,
+    }
+    paths = write_report(results, summary, provenance)
+    print(paths["markdown"].read_text())
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
