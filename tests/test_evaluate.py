@@ -61,6 +61,18 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         state={"model": other},
         dataset_hash="another-dataset",
     )
+    first = int((td["episode"] < 12).sum())  # the first 12 whole trajectories
+    elsewhere = write_dataset(
+        root / "contour_data", td[:first], risk[:12], held_fraction=0.5, metadata={"map": "contour"}
+    )
+    paths["trained_elsewhere"] = save_checkpoint(
+        root / "elsewhere.pt",
+        kind="representation",
+        step=0,
+        config={"model": to_dict(other.cfg), "dataset": str(elsewhere)},
+        state={"model": other},
+        dataset_hash="another-dataset",
+    )
     paths["anonymous"] = save_checkpoint(
         root / "anon.pt",
         kind="representation",
@@ -180,6 +192,7 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
     [
         ("--checkpoint {other_env}", "does not match the dataset: data.map='contour'"),
         ("--checkpoint {anonymous}", "records no map/env name"),
+        ("--checkpoint {trained_elsewhere}", "contour_data/meta.json:map='contour' but the dataset's map"),
         ("--checkpoint {root}/missing.pt", "checkpoint not found"),
         ("--checkpoint {root}/garbage.pt", "not a momo-rl checkpoint"),
         ("--checkpoint {momo} --delta 0..1.5", "must lie in \\[0, 1\\]"),

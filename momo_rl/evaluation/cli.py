@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import json
 import math
 import platform
 import re
@@ -202,6 +203,19 @@ def _find_env_names(tree: Any, prefix: str = "") -> dict[str, str]:
     return found
 
 
+def _training_dataset_env(config: dict[str, Any]) -> dict[str, str]:
+    """map/env from the meta.json of the dataset directory named by the checkpoint's ``dataset`` key."""
+    path = config.get("dataset") if isinstance(config, dict) else None
+    if not isinstance(path, str) or not path:
+        return {}
+    meta_file = Path(path) / "meta.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {f"{meta_file}:{k}": v for k, v in meta.items() if k in ("map", "env") and isinstance(v, str)}
+
+
 def _normalise_map(name: str) -> str:
     return Path(name).stem if name.endswith((".yaml", ".yml")) else name
 
@@ -210,12 +224,14 @@ def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], so
     """Raise ``EvaluationError`` when a checkpoint was trained on another environment than the dataset's.
 
     Same training data (content hash) passes. Otherwise the map / env names recorded in the checkpoint
-    (its config or extra) must equal the dataset's; when the checkpoint records none, it is an error
-    too, since nothing shows the two belong together.
+    (its config or extra, or the meta.json of the training dataset its config names, when that still
+    exists) must equal the dataset's; when none is recorded it is an error too, since nothing shows the
+    two belong together.
     """
     train_hash = (dataset_meta.get("content_hash") or {}).get("train")
     same_data = ckpt.dataset_hash is not None and ckpt.dataset_hash == train_hash
     recorded = {**_find_env_names(ckpt.config), **_find_env_names(ckpt.extra, "extra.")}
+    recorded.update(_training_dataset_env(ckpt.config))
     info = {"dataset_hash_match": same_data, "recorded_env": recorded}
     if same_data:
         return info
@@ -225,7 +241,7 @@ def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], so
         theirs = dataset_meta.get(field)
         if not isinstance(theirs, str):
             continue
-        names = {k: v for k, v in recorded.items() if k.rsplit(".", 1)[-1].startswith(field)}
+        names = {k: v for k, v in recorded.items() if re.split(r"[.:]", k)[-1].startswith(field)}
         for key, value in names.items():
             compared = True
             if _normalise_map(value) != _normalise_map(theirs):
