@@ -20,8 +20,19 @@ checkpoint), ``tracker.pt`` (a train_tracker ``tracker.pt``) and, optionally, ``
 ``datasets/generate.py`` config of the data ``momo.pt`` was trained on (default: the demo's own dataset
 recipe). Generation is deterministic, so the demo regenerates that dataset and uses ``momo.pt`` only when
 the content hash matches the one stored in the checkpoint; otherwise, or when a file is missing, it says
-so and trains a small one. Nothing is written outside the output folder; an existing output folder is
+so and trains a small one. Nothing is written outside the output folder. Running the demo again on a
+finished output folder (same recipe and flags) only prints its summary; any other existing folder is
 refused unless ``--overwrite``, and only a folder this demo made (it holds ``demo.json``) is replaced.
+
+To ship checkpoints made by the committed recipes (full dataset, CPU MoMo recipe, tracker recipe)::
+
+    python datasets/generate.py --config configs/datasets/four_obstacles.yaml
+    python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=momo
+    python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles out=runs/tracker/fo
+    mkdir -p checkpoints/point/four_obstacles && cd checkpoints/point/four_obstacles
+    cp ../../../configs/datasets/four_obstacles.yaml dataset.yaml
+    cp ../../../runs/repr/four_obstacles-momo-s0/checkpoints/step_000020000.pt momo.pt
+    cp ../../../runs/tracker/fo/tracker.pt tracker.pt
 """
 
 from __future__ import annotations
@@ -64,13 +75,16 @@ class DemoRecipe:
 
 
 RECIPES: dict[str, DemoRecipe] = {
-    # ≤ 15 min on 2 quiet cores: 1,500 trajectories (~360k transitions, 150 held out), 3k MoMo steps at
-    # batch 128 (the throwaway prototype modulated from ~5k), a tracker stopped at 95 % success.
+    # Aimed at ≤ 15 min on 2 quiet cores (estimated from ~120 ms per MoMo step at batch 128 and the
+    # tracker recipe's ≤ 20 min for 60k frames; not yet timed on a quiet machine): 1,500 trajectories
+    # (~360k transitions, 150 held out, ~10 s), 2.5k MoMo steps (~5 min; the throwaway prototype started
+    # to modulate from ~5k), a SAC tracker of ≤ 20k frames stopped at 95 % success (≤ ~7 min), 30 queries
+    # × 11 Δ open and closed loop (~1-2 min).
     "small": DemoRecipe(
         dataset=("collect.n_trajectories=1500", "collect.n_agents=256"),
-        representation=("steps=3000", "batch_size=128", "checkpoint_every=1000", "threads=2"),
-        tracker=("steps=30000", "target_success=0.95", "eval_every=5000", "eval_episodes=128", "threads=2"),
-        queries=50,
+        representation=("steps=2500", "batch_size=128", "checkpoint_every=500", "threads=2"),
+        tracker=("steps=20000", "target_success=0.95", "eval_every=4000", "eval_episodes=128", "threads=2"),
+        queries=30,
         deltas="0..1",
         bootstrap=1000,
         plot_queries=4,
@@ -115,11 +129,23 @@ def closed_loop_available() -> bool:
     return importlib.util.find_spec("momo_rl.evaluation.closed_loop") is not None
 
 
+def finished_demo(out: Path, recipe: str, retrain: bool) -> dict[str, Any] | None:
+    """The summary of a complete earlier demo in ``out`` made with the same recipe and flags, else None."""
+    try:
+        marker = json.loads((out / MARKER).read_text())
+        summary = json.loads((out / "summary.json").read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    same = marker.get("recipe") == recipe and marker.get("retrain") == retrain
+    return summary if same and summary.get("recipe") == recipe else None
+
+
 def prepare_out_dir(out: Path, overwrite: bool) -> None:
     """Refuse an existing folder unless ``overwrite``; even then replace only a folder the demo made."""
     if out.exists() and any(out.iterdir()):
         if not overwrite:
-            raise ExistsError(f"{out} already exists: pass --overwrite to replace it")
+            raise ExistsError(f"{out} already exists and holds no finished demo of this recipe: pass "
+                              f"--overwrite to replace it")
         if not (out / MARKER).exists():
             raise ExistsError(f"{out} was not made by the demo (no {MARKER}); refusing to delete it")
         shutil.rmtree(out)
@@ -243,6 +269,11 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
             raise ValueError(f"unknown recipe {recipe!r}: choose one of {sorted(RECIPES)}")
         recipe = RECIPES[recipe]
     out, pretrained = Path(out), Path(pretrained)
+    done = None if overwrite else finished_demo(out, recipe_name, retrain)
+    if done is not None:  # idempotent: a second run reports the first one instead of failing
+        print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
+        print(format_summary(done))
+        return done
     prepare_out_dir(out, overwrite)
     t0 = time.perf_counter()
     timings: dict[str, float] = {}

@@ -52,9 +52,14 @@ def test_demo_leaves_metrics_plots_and_a_summary(demo) -> None:
     assert summary["timings"]["total_s"] > 0
 
 
-def test_demo_refuses_to_clobber(demo, tmp_path, capsys) -> None:
-    assert main(["--recipe", "tiny", "--out", str(demo["out"]), "--no-progress"]) == 2
+def test_demo_is_idempotent_and_refuses_to_clobber(demo, tmp_path, capsys) -> None:
+    before = (demo["out"] / "summary.json").stat().st_mtime_ns
+    assert main(["--recipe", "tiny", "--out", str(demo["out"]), "--no-progress"]) == 0  # already done
+    assert "already holds a finished demo" in capsys.readouterr().out
+    assert (demo["out"] / "summary.json").stat().st_mtime_ns == before
+    assert main(["--recipe", "small", "--out", str(demo["out"]), "--no-progress"]) == 2  # another recipe
     assert "--overwrite" in capsys.readouterr().err
+    assert (demo["out"] / "summary.json").stat().st_mtime_ns == before
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
