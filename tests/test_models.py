@@ -176,3 +176,33 @@ def test_momo_ranking_flips_with_delta_and_ivi_cannot():
     ok_right, ok_left = _ranks_true_future(_train_line("ivi", steps=100))
     # IvI's score ignores Δ, so for no anchor can it rank both futures correctly
     assert not (ok_right & ok_left).any()
+
+
+@pytest.mark.parametrize("film_inner", [False, True])
+def test_residual_mlp_equals_the_plain_two_layer_blocks(film_inner):
+    """The fused block (W2 W1 product, residual in the addmm, bias in the FiLM shift) is the paper's block."""
+    from torch.nn.functional import silu
+
+    torch.manual_seed(0)
+    enc = make_representation(ModelConfig(kind="momo", film_inner=film_inner, **SMALL)).double().encoder
+    x = torch.randn(5, 4, dtype=torch.float64)
+    n = enc.num_sites
+    scales = [1 + 0.3 * torch.randn(5, 16, dtype=torch.float64) for _ in range(n)]
+    shifts = [0.3 * torch.randn(5, 16, dtype=torch.float64) for _ in range(n)]
+    h = silu(scales[0] * enc.input(x) + shifts[0])
+    site = 1
+    for inner, outer in zip(enc.inner, enc.outer):
+        if film_inner:
+            a = silu(scales[site] * h + shifts[site])
+            site += 1
+        else:
+            a = silu(h)
+        h = silu(scales[site] * (outer(inner(a)) + h) + shifts[site])
+        site += 1
+    torch.testing.assert_close(enc(x, scales, shifts), enc.output(h))
+    plain = x.new_tensor(0.0)
+    h = silu(enc.input(x))
+    for inner, outer in zip(enc.inner, enc.outer):
+        h = silu(outer(inner(silu(h))) + h)
+    plain = enc.output(h)
+    torch.testing.assert_close(enc(x), plain)

@@ -41,21 +41,33 @@ class ResidualMLP(nn.Module):
 
     def trunk(self, h: Tensor, scales: Sequence[Tensor] | None = None,
               shifts: Sequence[Tensor] | None = None) -> Tensor:
-        """Everything after the (Δ-independent) input layer; ``h`` is the input layer's pre-activation."""
+        """Everything after the (Δ-independent) input layer; ``h`` is the input layer's pre-activation.
+
+        A block has no nonlinearity between W1 and W2, so it applies their product W = W2 W1 (bias
+        c = W2 b1 + b2): one [N, w]×[w, w] matmul per block instead of two, the residual added by the same
+        addmm, and c folded into the FiLM shift (λ⊙(h + c) + β = λ⊙h + (β + λ⊙c)). The function and the
+        gradients of W1, b1, W2, b2 are those of the two-layer block; only the rounding differs.
+        """
         film = scales is not None
         if film and (len(scales) != self.num_sites or shifts is None or len(shifts) != self.num_sites):
             raise ValueError(f"FiLM needs {self.num_sites} scales and shifts")
         site = 0
 
-        def act(pre: Tensor) -> Tensor:
+        def act(pre: Tensor, bias: Tensor | None = None) -> Tensor:
             nonlocal site
             if film:
-                pre = torch.addcmul(shifts[site], scales[site], pre)
+                shift = shifts[site] if bias is None else torch.addcmul(shifts[site], scales[site], bias)
+                pre = torch.addcmul(shift, scales[site], pre)
                 site += 1
+            elif bias is not None:
+                pre = pre + bias
             return F.silu(pre)
 
         x = act(h)
         for inner, outer in zip(self.inner, self.outer):
+            weight = outer.weight @ inner.weight
+            bias = torch.addmv(outer.bias, outer.weight, inner.bias)
             a = act(x) if (film and self.film_inner) else F.silu(x)
-            x = act(outer(inner(a)) + x)
+            flat = torch.addmm(x.reshape(-1, self.width), a.reshape(-1, self.width), weight.t())  # x + a Wᵀ
+            x = act(flat.reshape(x.shape), bias)
         return self.output(x)

@@ -190,6 +190,8 @@ class MoMoRepresentation(Representation):
         h = _groups(self.encoder.input(future), group)  # [G, K, w]: future j's input layer, Δ-free
         sc = [_groups(s, group).unsqueeze(2) for s in scales]  # [G, K_i, 1, w]
         sh = [_groups(s, group).unsqueeze(2) for s in shifts]
+        if bf16:  # the approximation: the K² evaluations' activations and matmuls in bfloat16
+            h, sc, sh = h.bfloat16(), [s.bfloat16() for s in sc], [s.bfloat16() for s in sh]
         with torch.autocast(device_type=h.device.type, dtype=torch.bfloat16, enabled=bf16):
             psi_pair = self.encoder.trunk(h.unsqueeze(1), sc, sh)  # [G, K_i, K_j, d]
         psi_pair = psi_pair.to(phi.dtype)
