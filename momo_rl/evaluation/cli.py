@@ -502,6 +502,7 @@ def write_outputs(
             out / "cost_vs_delta.png",
             curves,
             title=f"{grid_map.name}: plan cost vs Δ ({len(queries)} queries)",
+            band="95 % bootstrap CI of the mean (several seeds: range of the seed means)",
         )
     ratios = {
         name: (

@@ -136,8 +136,9 @@ def plot_cost_curves(
     path: str | Path,
     curves: Mapping[str, Mapping[str, Any]],
     title: str = "",
+    band: str = "95 % CI of the mean",
 ) -> Path:
-    """Mean total plan cost vs Δ, one line per method, 95 % bootstrap band of the mean, dashed linear trend.
+    """Mean total plan cost vs Δ, one line per method, a band (``band`` says what), dashed linear trend.
 
     curves: {method: {"deltas": [K], "mean": [K], "lo": [K], "hi": [K]}}.
     """
@@ -154,7 +155,8 @@ def plot_cost_curves(
     ax.set_ylabel("total waypoint cost Σ δ")
     ax.set_xlim(0, 1)
     ax.grid(alpha=0.3)
-    ax.legend(fontsize=8, title="band: 95 % CI of the mean; dashed: linear trend", title_fontsize=7)
+    ax.legend(fontsize=8, loc="best", framealpha=0.85)
+    fig.text(0.01, -0.01, f"band: {band}; dashed: linear trend", fontsize=7, color="#444444", va="top")
     ax.set_title(title, fontsize=10)
     return _save(fig, path)
 
