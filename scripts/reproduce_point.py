@@ -63,6 +63,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--seeds", default="0", help="training seeds, comma-separated (e.g. 0,1,2)")
     p.add_argument("--dataset-size", choices=("full", "tiny"), default="full",
                    help="configs/datasets/<map>.yaml (full, default) or <map>_tiny.yaml")
+    p.add_argument("--data-workers", type=int, default=2,
+                   help="processes generating a dataset (the data do not depend on it; default 2)")
     p.add_argument("--repr-config", action="append", default=[], metavar="YAML",
                    help="extra train_repr config after configs/repr/<map>.yaml (e.g. configs/repr/gpu.yaml)")
     p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
@@ -82,6 +84,8 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error(f"--seeds must be comma-separated ints, got {args.seeds!r}")
     if not args.seeds:
         p.error("--seeds needs at least one seed")
+    if args.data_workers < 1:
+        p.error(f"--data-workers must be >= 1, got {args.data_workers}")
     if args.queries < 1:
         p.error(f"--queries must be >= 1, got {args.queries}")
     return args
@@ -135,7 +139,7 @@ class Pipeline:
         path = Path(self.args.data_dir) / f"{map_name}{suffix}"
         config = CONFIG_DIR / "datasets" / f"{map_name}{suffix}.yaml"
         argv = [sys.executable, _rel(REPO_ROOT / "datasets" / "generate.py"), "--config", _rel(config),
-                f"out={path}"]
+                f"out={path}", f"workers={self.args.data_workers}"]
         if (path / "meta.json").exists():
             self.command(argv, f"{map_name}/dataset", "dataset exists")
         elif path.exists() and any(path.iterdir()):
@@ -211,16 +215,24 @@ def machine() -> dict[str, Any]:
             "git_commit": commit}
 
 
+def dataset_facts(path: Path) -> dict[str, Any]:
+    meta = json.loads((path / "meta.json").read_text())
+    keys = ("content_hash", "counts", "seeds", "risk_weights", "alpha")
+    scaler = (meta.get("scaler") or {}).get("kind")
+    return {"path": str(path), **{k: meta.get(k) for k in keys}, "scaler": scaler}
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     pipe = Pipeline(args)
     methods = list(dict.fromkeys([*args.methods, REFERENCE]))  # IvI: the SSE reference
     results = Path(args.results)
     evaluated: dict[str, Path] = {}
+    datasets: dict[str, Path] = {}
     trained: dict[str, dict[str, Path]] = {}
     t0 = time.perf_counter()
     for map_name in args.maps:
-        dataset = pipe.dataset(map_name)
+        dataset = datasets[map_name] = pipe.dataset(map_name)
         runs = {m: [pipe.train(map_name, m, s, dataset) for s in args.seeds] for m in methods}
         trained[map_name] = {f"{m}-s{s}": r for m, dirs in runs.items() for s, r in zip(args.seeds, dirs)}
         evaluated[map_name] = pipe.evaluate(map_name, dataset, runs)
@@ -250,6 +262,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "repr_configs": args.repr_config,
         "repr_overrides": args.set,
         "steps": steps,
+        "datasets": {m: dataset_facts(d) for m, d in datasets.items()},
         "wall_s": pipe.timings,
         "this_call_wall_s": round(time.perf_counter() - t0, 1),
         "machine": machine(),
