@@ -272,7 +272,11 @@ def test_kdtree_and_torch_backends_agree_with_float64_brute_force(k: int) -> Non
         assert idx.shape == (50, 12, k) and dist.shape == (50, 12, k)
         assert torch.equal(idx.reshape(-1, k), ref_idx), backend
         torch.testing.assert_close(dist.reshape(-1, k).double(), ref_dist, rtol=1e-4, atol=1e-4)
-    assert SupportIndex(support).backend == "kdtree"  # auto on CPU, d_z = 4
+    auto = SupportIndex(support)  # CPU, d_z = 4: brute force for small queries, the tree for large ones
+    assert auto.backend == "kdtree"
+    assert torch.equal(auto.query(latents[:1], k)[0], ref_idx[:12].reshape(1, 12, k)) and auto._tree is None
+    auto.small_query_elements = 100
+    assert torch.equal(auto.query(latents, k)[0].reshape(-1, k), ref_idx) and auto._tree is not None
     assert SupportIndex(torch.randn(100, 12)).backend == "torch"
     with pytest.raises(ValueError, match="NaN or inf"):
         SupportIndex(torch.full((3, 4), float("nan")))

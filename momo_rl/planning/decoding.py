@@ -8,7 +8,8 @@ embed each held-out state with its own trajectory's Δ ([s; Δ_own]), which is �
 Two exact search backends: a chunked brute force in torch (any device, any d_z), and a KD-tree
 (scipy) for low-dimensional latents on the CPU, where brute force is memory-bound: 12,000 latent
 waypoints against 50,000 held-out states is a 600M-entry distance matrix (≈ 2 s on 2 cores) against
-≈ 40 ms for building and querying a tree. ``backend="auto"`` picks the tree on CPU for d_z ≤ 8.
+≈ 40 ms for building and querying a tree. ``backend="auto"`` picks the tree on CPU for d_z ≤ 8, once
+a query is large enough to pay for building it.
 """
 
 from __future__ import annotations
@@ -26,6 +27,8 @@ from torch import Tensor
 # Elements of one [queries, support] distance block; 2**24 float32 = 64 MiB.
 DEFAULT_CHUNK_ELEMENTS = 2**24
 KDTREE_MAX_DIM = 8
+# Below this many query × support distances, brute force beats building a KD-tree.
+SMALL_QUERY_ELEMENTS = 2**22
 Backend = Literal["auto", "torch", "kdtree"]
 BACKENDS = ("auto", "torch", "kdtree")
 
@@ -72,10 +75,19 @@ def nearest_neighbours(
 
 
 class SupportIndex:
-    """Exact nearest-neighbour search over one set of support embeddings [M, d_z]."""
+    """Exact nearest-neighbour search over one set of support embeddings [M, d_z].
+
+    ``backend="auto"`` on CPU with d_z ≤ 8 answers small queries (at most ``small_query_elements``
+    query × support distances, e.g. one 12-waypoint plan against 50k states) by brute force and builds
+    the KD-tree only for the first large one: a cold single query does not pay ≈ 15 ms of tree building.
+    """
 
     def __init__(
-        self, embeddings: Tensor, backend: Backend = "auto", chunk_elements: int = DEFAULT_CHUNK_ELEMENTS
+        self,
+        embeddings: Tensor,
+        backend: Backend = "auto",
+        chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
+        small_query_elements: int = SMALL_QUERY_ELEMENTS,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"decoding backend must be one of {BACKENDS}, got {backend!r}")
@@ -85,6 +97,7 @@ class SupportIndex:
             )
         if not bool(torch.isfinite(embeddings).all()):
             raise ValueError("support embeddings contain NaN or inf: the representation is broken at this Δ")
+        self.small_query_elements = small_query_elements if backend == "auto" else 0
         if backend == "auto":
             low_dim = embeddings.shape[1] <= KDTREE_MAX_DIM
             backend = "kdtree" if embeddings.device.type == "cpu" and low_dim else "torch"
@@ -99,7 +112,10 @@ class SupportIndex:
 
     def query(self, latents: Tensor, k: int = 1) -> tuple[Tensor, Tensor]:
         """Indices [..., k] and squared distances [..., k] of the k nearest support rows, nearest first."""
-        if self.backend == "torch":
+        small = self._tree is None and latents.numel() // max(latents.shape[-1], 1) * len(self) <= (
+            self.small_query_elements
+        )
+        if self.backend == "torch" or small:
             return nearest_neighbours(latents, self.embeddings, k, self.sqnorm, self.chunk_elements)
         d = self.embeddings.shape[1]
         if latents.dim() < 1 or latents.shape[-1] != d:
