@@ -6,7 +6,9 @@
 
 Paper architecture (d_in 4, d_z 4). "reference" is the slow loop-over-anchors conditioned loss of
 ``momo_rl.models.losses``: the same FLOPs as "momo", evaluated one anchor at a time. GFLOP/s counts the
-linear layers' multiply-adds (forward ×3 for forward + backward). Writes results/benchmarks/train_step.json.
+executed linear-layer multiply-adds (forward ×3 for forward + backward). Besides wall-clock ms it records
+the process CPU ms per step, which is less sensitive to other processes on a shared machine.
+Writes results/benchmarks/train_step.json.
 """
 
 from __future__ import annotations
@@ -28,9 +30,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def linear_flops(cfg: ModelConfig, kind: str, batch: int) -> float:
-    """Forward multiply-add FLOPs (×2) of one loss evaluation's linear layers."""
+    """Executed forward multiply-add FLOPs (×2) of one loss evaluation's linear layers.
+
+    A residual block applies its W2·W1 product (``ResidualMLP.trunk``): one w×w matmul per block, half the
+    paper architecture's nominal count (≈ 16 GFLOP per step at B = 256 for the two-layer form)."""
     w, d_in, d_z = cfg.width, cfg.obs_dim, cfg.latent_dim
-    trunk = cfg.n_blocks * 2 * w * w + w * d_z  # after the input layer
+    trunk = cfg.n_blocks * w * w + w * d_z  # after the input layer
     encoder = d_in * w + trunk
     if kind == "ivi":
         return 2.0 * (2 * batch * encoder + batch * batch * d_z)
@@ -42,19 +47,21 @@ def linear_flops(cfg: ModelConfig, kind: str, batch: int) -> float:
     return 2.0 * (batch * batch * trunk + batch * (per_anchor + d_in * w))
 
 
-def time_steps(step, n_warmup: int, n_timed: int, device: torch.device) -> float:
+def time_steps(step, n_warmup: int, n_timed: int, device: torch.device) -> tuple[float, float]:
+    """Median (wall ms, process CPU ms) per step."""
     for _ in range(n_warmup):
         step()
-    times = []
+    wall, cpu = [], []
     for _ in range(n_timed):
         if device.type == "cuda":
             torch.cuda.synchronize()
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         step()
         if device.type == "cuda":
             torch.cuda.synchronize()
-        times.append(time.perf_counter() - t)
-    return 1000 * statistics.median(times)
+        wall.append(time.perf_counter() - t)
+        cpu.append(time.process_time() - c)
+    return 1000 * statistics.median(wall), 1000 * statistics.median(cpu)
 
 
 def make_step(kind: str, batch: int, device: torch.device, compile_loss: bool, loss_cfg: LossConfig):
@@ -106,22 +113,25 @@ def main() -> None:
     loss_cfg = LossConfig(bf16=args.bf16, negatives_group=args.negatives_group)
     ms: dict[str, dict[str, float]] = {}
     gflops: dict[str, dict[str, float]] = {}
+    cpu_ms: dict[str, dict[str, float]] = {}
     for kind in args.kinds:
         for batch in args.batch:
             torch.manual_seed(0)
             step, cfg = make_step(kind, batch, device, args.compile, loss_cfg)
             n = args.reference_steps if kind == "reference" else args.steps
-            t = time_steps(step, n_warmup=1 if kind == "reference" else 3, n_timed=n, device=device)
+            t, cpu_t = time_steps(step, n_warmup=1 if kind == "reference" else 3, n_timed=n, device=device)
             flops = 3 * linear_flops(cfg, "ivi" if kind == "ivi" else "momo", batch)
             ms.setdefault(kind, {})[str(batch)] = round(t, 3)
+            cpu_ms.setdefault(kind, {})[str(batch)] = round(cpu_t, 3)
             gflops.setdefault(kind, {})[str(batch)] = round(flops / (t / 1000) / 1e9, 2)
-            print(f"{kind:>9}  B={batch:<4d} {t:9.2f} ms/step  {flops / 1e9:7.2f} GFLOP  "
-                  f"{flops / (t / 1000) / 1e9:7.1f} GFLOP/s", flush=True)
+            print(f"{kind:>9}  B={batch:<4d} {t:9.2f} ms/step  (CPU {cpu_t:9.2f} ms)  "
+                  f"{flops / 1e9:6.2f} GFLOP  {flops / (t / 1000) / 1e9:7.1f} GFLOP/s", flush=True)
     machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
                "torch": torch.__version__, "platform": platform.platform()}
     if device.type == "cuda":
         machine["gpu"] = torch.cuda.get_device_name(device)
     result = {"machine": machine, "device": str(device), "ms_per_step": ms, "gflop_per_s": gflops,
+              "cpu_ms_per_step": cpu_ms,
               "options": {"compile": args.compile, "bf16": args.bf16, "negatives_group": args.negatives_group,
                           "timed_steps": args.steps, "statistic": "median"},
               "command": "python benchmarks/bench_train_step.py " + " ".join(

@@ -69,10 +69,7 @@ def contrastive_loss(model: Representation, anchor: Tensor, future: Tensor, delt
                      convention: str = "softmax", group: int = 0, bf16: bool = False
                      ) -> tuple[Tensor, dict[str, Tensor], Tensor]:
     """(loss, metrics, l2) for IvI / IvI-SA / MoMo; l2 = mean of ψ² over anchors and positive futures."""
-    if isinstance(model, MoMoRepresentation):
-        logits, psi_a, psi_f = model.contrastive_logits(anchor, future, delta, group=group, bf16=bf16)
-    else:
-        logits, psi_a, psi_f = model.contrastive_logits(anchor, future, delta, group=group)
+    logits, psi_a, psi_f = model.contrastive_logits(anchor, future, delta, group=group, bf16=bf16)
     if convention == "ivi_code":
         loss, acc = ivi_code_info_nce(logits, model.latent_dim)
     else:
@@ -89,14 +86,13 @@ def conditioned_info_nce_reference(model: MoMoRepresentation, anchor: Tensor, fu
     """
     B = anchor.shape[0]
     delta = delta.reshape(B, 1)
-    log_s = torch.empty(B, B, dtype=anchor.dtype, device=anchor.device)  # log_s[i, j] = log S^{Δi}_ij
     rows = []
     for i in range(B):
         d_i = delta[i].expand(B, 1)
         phi_i = model.transition(delta[i]) @ model.encode(anchor[i], delta[i])
         psi_j = model.encode(future, d_i)  # every future under Δ_i
         rows.append(-0.5 * ((phi_i - psi_j) ** 2).sum(-1))
-    log_s = torch.stack(rows)
+    log_s = torch.stack(rows)  # log_s[i, j] = log S^{Δi}_ij
     total = anchor.new_zeros(())
     for i in range(B):
         keep = torch.ones(B, dtype=torch.bool, device=anchor.device)

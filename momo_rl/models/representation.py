@@ -70,18 +70,18 @@ class Representation(nn.Module):
             raise ValueError(f"{self.kind} is preference-conditioned: encode/transition need a Δ")
         return check_delta(delta, obs.shape[:-1], obs.device).to(obs.dtype)
 
-    def _device(self) -> torch.device:
-        return next(self.buffers(), next(self.parameters(), torch.empty(0))).device
-
     def encode(self, obs: Tensor, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError
 
-    def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor,
-                           group: int = 0) -> tuple[Tensor, Tensor, Tensor]:
-        """(M [G, K, K], ψ of anchors [B, d], ψ of positive futures [B, d]); G·K = B (G = 1 by default)."""
+    def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor, group: int = 0,
+                           bf16: bool = False) -> tuple[Tensor, Tensor, Tensor]:
+        """(M [G, K, K], ψ of anchors [B, d], ψ of positive futures [B, d]); G·K = B (G = 1 by default).
+
+        ``group`` contrasts each pair only with the K − 1 others of its group; ``bf16`` lowers the precision
+        of the B² part (MoMo only; the other kinds have no B² encoder work)."""
         raise NotImplementedError(f"{self.kind} is not trained with a contrastive loss")
 
 
@@ -121,8 +121,8 @@ class IvIRepresentation(Representation):
         d = check_delta(delta, device=self.A.device)
         return self.A.expand(*d.shape[:-1], self.latent_dim, self.latent_dim)
 
-    def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor,
-                           group: int = 0) -> tuple[Tensor, Tensor, Tensor]:
+    def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor, group: int = 0,
+                           bf16: bool = False) -> tuple[Tensor, Tensor, Tensor]:
         psi_a = self.encode(anchor, delta)
         psi_f = self.encode(future, delta)
         phi = psi_a @ self.A.t()
@@ -216,7 +216,8 @@ class VIPSARepresentation(Representation):
         return self.encoder(torch.cat([self._check_obs(obs), self._delta_for(obs, delta)], dim=-1))
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
-        eye = torch.eye(self.latent_dim, device=self._device())
+        """VIP learns no transition: the identity, so that interpolation is the only sensible planner."""
+        eye = torch.eye(self.latent_dim, device=self.encoder.output.weight.device)
         if delta is None:
             return eye
         return eye.expand(*check_delta(delta).shape[:-1], self.latent_dim, self.latent_dim)
