@@ -6,6 +6,14 @@
 Reads top to bottom: config → data → model → loop (sample pairs, loss, norm dual, Adam) → checkpoints.
 The run directory holds ``config.json`` (the resolved config), ``metrics.csv`` and ``checkpoints/``;
 ``momo_rl.load_representation(run_dir)`` gives the trained model back.
+
+Choices where the paper is silent (each one a config key): positive offsets include k = 0 (IvI reference,
+``include_zero``); InfoNCE keeps the positive in the denominators (paper's implementation note,
+``loss.convention``) and averages (row + column) / 2 over anchors; the norm statistic l2 averages ψ² over
+the anchors and the positive futures (for MoMo each under its own Δ); the dual log λ has its own Adam
+parameter group (``loss.dual_lr``, default the model's lr) and is not part of the gradient clip
+(``clip_dual``). VIP-SA draws (o_0, o, o', g) tuples from single trajectories (``VIPSampler``); PCA-SA is
+fitted by one SVD and saved as a step-0 checkpoint.
 """
 
 from __future__ import annotations

@@ -1,6 +1,8 @@
 # CPU recipe (2 cores) for Point apartment: a starting point, to be tuned by measurement (issue 3).
 # python train_repr.py --config configs/repr/apartment.yaml model.kind=momo
 # GPU (the paper's recipe): add --config configs/repr/gpu.yaml
+# compile=true: measured ~1.7x faster MoMo steps on this CPU (1 thread, loaded machine) after a one-off
+# compile of 1-2.5 minutes.
 dataset: data/apartment
 model:
   kind: momo
