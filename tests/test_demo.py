@@ -8,9 +8,10 @@ from pathlib import Path
 
 import pytest
 
+from momo_rl.config import load_config
 from momo_rl.data.dataset import write_dataset
 from momo_rl.data.synthetic import random_walk_transitions
-from momo_rl.demo import MARKER, closed_loop_available, main, pretrained_representation, run_demo
+from momo_rl.demo import MARKER, RECIPES, closed_loop_available, main, pretrained_representation, run_demo
 from momo_rl.io import ExistsError
 
 
@@ -21,15 +22,17 @@ def strict_json(path: Path) -> dict:
     return json.loads(path.read_text(), parse_constant=no_nan)
 
 
-@pytest.fixture(scope="module")
-def demo(tmp_path_factory: pytest.TempPathFactory) -> dict:
-    root = tmp_path_factory.mktemp("demo")
-    out = root / "demo"
-    summary = run_demo(out, "tiny", pretrained=root / "no-checkpoints", progress=False, threads=1)
-    return {"root": root, "out": out, "summary": summary}
+def test_demo_end_to_end(tmp_path, capsys) -> None:
+    """One demo run (the expensive part) checked several ways; one test so xdist never runs it twice."""
+    out = tmp_path / "demo"
+    summary = run_demo(out, "tiny", pretrained=tmp_path / "no-checkpoints", progress=False, threads=1)
+    demo = {"root": tmp_path, "out": out, "summary": summary}
+    check_outputs(demo)
+    check_idempotent_and_no_clobbering(demo, tmp_path, capsys)
+    check_pretrained_checkpoints_only_on_their_own_data(demo, tmp_path / "shipped")
 
 
-def test_demo_leaves_metrics_plots_and_a_summary(demo) -> None:
+def check_outputs(demo: dict) -> None:
     out, summary = demo["out"], demo["summary"]
     metrics = strict_json(out / "eval" / "metrics.json")
     assert metrics["protocol"]["deltas"] == [0.0, 0.5, 1.0] and metrics["protocol"]["queries"] == 3
@@ -52,7 +55,7 @@ def test_demo_leaves_metrics_plots_and_a_summary(demo) -> None:
     assert summary["timings"]["total_s"] > 0
 
 
-def test_demo_is_idempotent_and_refuses_to_clobber(demo, tmp_path, capsys) -> None:
+def check_idempotent_and_no_clobbering(demo: dict, tmp_path: Path, capsys) -> None:
     before = (demo["out"] / "summary.json").stat().st_mtime_ns
     assert main(["--recipe", "tiny", "--out", str(demo["out"]), "--no-progress"]) == 0  # already done
     assert "already holds a finished demo" in capsys.readouterr().out
@@ -69,9 +72,9 @@ def test_demo_is_idempotent_and_refuses_to_clobber(demo, tmp_path, capsys) -> No
     assert not (foreign / MARKER).exists()
 
 
-def test_pretrained_checkpoints_are_used_only_on_their_own_data(demo, tmp_path) -> None:
+def check_pretrained_checkpoints_only_on_their_own_data(demo: dict, tmp_path: Path) -> None:
     shipped = tmp_path / "checkpoints"
-    shipped.mkdir()
+    shipped.mkdir(parents=True)
     latest = sorted((demo["out"] / "repr" / "momo" / "checkpoints").glob("step_*.pt"))[-1]
     shutil.copy(latest, shipped / "momo.pt")
     if closed_loop_available():
@@ -85,3 +88,21 @@ def test_pretrained_checkpoints_are_used_only_on_their_own_data(demo, tmp_path) 
     other = write_dataset(tmp_path / "other", td, risk, held_fraction=0.2)
     path, why = pretrained_representation(other, shipped)
     assert path is None and "not on the regenerated" in why
+
+
+@pytest.mark.parametrize("name", sorted(RECIPES))
+def test_every_recipe_fits_the_committed_configs(name) -> None:
+    """A typo in a recipe's overrides would only surface minutes into a demo: check them all up front."""
+    from momo_rl.demo import DATASET_CONFIG, REPR_CONFIG, TRACKER_CONFIG, _script
+
+    recipe = RECIPES[name]
+    data = load_config(_script("datasets/generate.py").GenerateConfig, [DATASET_CONFIG], recipe.dataset)
+    data.validate()
+    repr_cfg = load_config(_script("train_repr.py").Config, [REPR_CONFIG], ["model.kind=momo",
+                                                                          *recipe.representation])
+    assert repr_cfg.model.kind == "momo" and repr_cfg.steps >= 1
+    from policies.sac import TrackerConfig
+
+    tracker = load_config(TrackerConfig, [TRACKER_CONFIG], ["env.map=four_obstacles", *recipe.tracker])
+    tracker.validate()
+    assert recipe.queries >= 1
