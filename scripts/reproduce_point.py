@@ -44,7 +44,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
 
 from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
-from momo_rl.config import CONFIG_DIR, load_config  # noqa: E402
+from momo_rl.config import CONFIG_DIR, ConfigError, load_config  # noqa: E402
 from momo_rl.evaluation.report import load_summary, write_report  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
@@ -279,4 +279,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    try:
+        sys.exit(main())
+    except subprocess.CalledProcessError as e:
+        print(f"reproduce_point: a step failed (exit status {e.returncode}): {shlex.join(e.cmd)}\n"
+              "finished steps are kept: rerun the same command to resume", file=sys.stderr)
+        sys.exit(e.returncode or 1)
+    except ConfigError as e:  # a bad --set / --repr-config, caught before anything runs
+        sys.exit(f"reproduce_point: {e}")
