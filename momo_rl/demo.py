@@ -184,11 +184,31 @@ def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | N
         ckpt = load_checkpoint(path)
     except CheckpointError as e:
         return None, f"the pretrained representation cannot be used: {e}"
+    kind = (ckpt.config.get("model") or {}).get("kind")
+    if kind != "momo":
+        return None, f"{path} holds a {kind!r} representation, not 'momo'"
     train_hash = load_dataset(dataset, "train", verify=False).content_hash
     if ckpt.dataset_hash != train_hash:
         return None, (f"{path} was trained on dataset {ckpt.dataset_hash}, not on the regenerated "
                       f"{train_hash}")
     return path, f"using the pretrained representation {path}"
+
+
+def pretrained_tracker(pretrained: Path) -> tuple[Path | None, str]:
+    """``(checkpoint, why)``: the shipped tracker when it is a readable tracker for this demo's map."""
+    from momo_rl.checkpoint import CheckpointError, load_checkpoint
+
+    path = pretrained / "tracker.pt"
+    if not path.exists():
+        return None, f"no pretrained tracker at {path}"
+    try:
+        ckpt = load_checkpoint(path)
+    except CheckpointError as e:
+        return None, f"the pretrained tracker cannot be used: {e}"
+    tracker_map = (ckpt.config.get("env") or {}).get("map")
+    if tracker_map != MAP:
+        return None, f"{path} was trained on map {tracker_map!r}, not {MAP!r}"
+    return path, f"using the pretrained tracker {path}"
 
 
 def run_evaluation(out: Path, dataset: Path, momo: Path, tracker: Path | None, recipe: DemoRecipe,
@@ -316,13 +336,13 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     if not closed_loop_available():
         note("closed-loop evaluation (momo_rl.evaluation.closed_loop) is not available yet: no tracker, "
              "stopping after open loop")
-    elif not retrain and (pretrained / "tracker.pt").exists():
-        tracker = pretrained / "tracker.pt"
-        note(f"using the pretrained tracker {tracker}")
     else:
-        reason = "--retrain" if retrain else f"no pretrained tracker at {pretrained / 'tracker.pt'}"
-        note(f"tracker: training a small SAC tracker ({reason}): {' '.join(recipe.tracker)}")
-        tracker = train_tracker(out / "tracker", recipe.tracker)
+        tracker, why = (None, "--retrain") if retrain else pretrained_tracker(pretrained)
+        if tracker is None:
+            note(f"tracker: training a small SAC tracker ({why}): {' '.join(recipe.tracker)}")
+            tracker = train_tracker(out / "tracker", recipe.tracker)
+        else:
+            note(why)
     lap("tracker_s", t)
 
     # -- 4. evaluation

@@ -8,10 +8,19 @@ from pathlib import Path
 
 import pytest
 
+from momo_rl.checkpoint import save_checkpoint
 from momo_rl.config import load_config
 from momo_rl.data.dataset import write_dataset
 from momo_rl.data.synthetic import random_walk_transitions
-from momo_rl.demo import MARKER, RECIPES, closed_loop_available, main, pretrained_representation, run_demo
+from momo_rl.demo import (
+    MARKER,
+    RECIPES,
+    closed_loop_available,
+    main,
+    pretrained_representation,
+    pretrained_tracker,
+    run_demo,
+)
 from momo_rl.io import ExistsError
 
 
@@ -82,12 +91,23 @@ def check_pretrained_checkpoints_only_on_their_own_data(demo: dict, tmp_path: Pa
     summary = run_demo(tmp_path / "again", "tiny", pretrained=shipped, progress=False, threads=1)
     assert summary["representation"] == str(shipped / "momo.pt")  # same recipe → same data hash
     assert not (tmp_path / "again" / "repr").exists() and not (tmp_path / "again" / "tracker").exists()
+    if closed_loop_available():
+        assert summary["tracker"] == str(shipped / "tracker.pt")
     assert summary["open_loop"] == demo["summary"]["open_loop"]  # same checkpoint, data and queries
 
     td, risk = random_walk_transitions(30, seed=1)
     other = write_dataset(tmp_path / "other", td, risk, held_fraction=0.2)
     path, why = pretrained_representation(other, shipped)
     assert path is None and "not on the regenerated" in why
+
+    elsewhere = tmp_path / "elsewhere"
+    save_checkpoint(elsewhere / "tracker.pt", kind="tracker", step=1, config={"env": {"map": "contour"}},
+                    state={})
+    path, why = pretrained_tracker(elsewhere)
+    assert path is None and "trained on map 'contour'" in why
+    (elsewhere / "momo.pt").write_bytes(b"not a checkpoint")
+    path, why = pretrained_representation(other, elsewhere)
+    assert path is None and "cannot be used" in why
 
 
 @pytest.mark.parametrize("name", sorted(RECIPES))
