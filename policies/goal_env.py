@@ -311,10 +311,14 @@ def make_goal_env(
     sample_goals: bool = True,
     seed: int = 0,
     device: str | torch.device = "cpu",
+    grid_map: GridMap | None = None,
 ) -> GoalReachingEnv:
-    """The configured task with ``num_envs`` agents; ``sample_goals=False``: starts and goals from outside."""
+    """The configured task with ``num_envs`` agents; ``sample_goals=False``: starts and goals from outside.
+
+    ``grid_map`` replaces loading ``cfg.map`` (a map already in memory, e.g. the evaluated dataset's).
+    """
     cfg.validate()
-    grid_map = load_map(cfg.map)
+    grid_map = grid_map if grid_map is not None else load_map(cfg.map)
     sampler = GridGoalSampler(grid_map, cfg.min_cells, cfg.max_cells) if sample_goals else None
     return GoalReachingEnv(
         PointSimulator(grid_map, num_envs),

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -156,3 +158,38 @@ def test_bad_plans_are_rejected(room):
     with pytest.raises(ValueError, match="free cell"):
         roll_out(PDTracker(), room, torch.tensor([[0.0, 0.0]]), waypoints, goal)
     assert np.isfinite(ClosedLoopConfig().alpha)
+
+
+class QueryPair(SimpleNamespace):
+    def __len__(self) -> int:
+        return len(self.start)
+
+
+def test_evaluate_hook_reports_every_method_and_tracker(room, tmp_path):
+    from argparse import Namespace
+
+    from momo_rl.evaluation.cli import EvaluationError
+    from momo_rl.evaluation.closed_loop import evaluate
+
+    deltas = [0.0, 1.0]
+    hug_then_clear = np.array([[HUG, CLEAR]] * 2, dtype=np.float32)  # [Q=2, K=2, n=3, 2]
+    plans = np.concatenate([hug_then_clear, np.zeros_like(hug_then_clear)], -1)  # observations [x, y, 0, 0]
+    obs = lambda xy: torch.tensor([[*xy, 0.0, 0.0]] * 2)  # noqa: E731
+    args = Namespace(tracker=[], bootstrap=50, seed=0, plot_queries=1, switch_radius=0.25, waypoint_steps=100,
+                     goal_radius=0.25, max_steps=600)
+    context = SimpleNamespace(
+        args=args, dataset=SimpleNamespace(meta={"alpha": 0.9}), grid_map=load_map(room.map),
+        queries=QueryPair(start=obs(START), goal=obs(GOAL)), deltas=deltas,
+        results={"momo": [SimpleNamespace(plans=plans)]}, out_dir=tmp_path, device="cpu")
+    report = evaluate(context)
+    pd = report["methods"]["momo"]["pd"]
+    assert pd["min_success"] == 1.0
+    assert pd["spearman_delta_cvar"] == pytest.approx(-1.0)  # Δ = 0 got the hugging plan here
+    assert report["table"]["momo"]["pd"]["min_success"] == 1.0
+    assert report["protocol"]["alpha"] == 0.9
+    assert (tmp_path / "closed_loop.npz").exists() and (tmp_path / "closed_loop_curves.png").exists()
+    with np.load(tmp_path / "closed_loop.npz") as f:
+        assert f["momo/pd/positions"].shape[0] == 4
+    args.tracker = [str(tmp_path / "missing.pt")]
+    with pytest.raises(EvaluationError, match="missing.pt"):
+        evaluate(context)

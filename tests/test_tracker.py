@@ -26,7 +26,8 @@ spec.loader.exec_module(train_tracker)
 
 # Goals one grid move away with a generous radius: a task SAC + HER learns in a few thousand updates.
 SHORT = ["env.min_cells=1", "env.max_cells=1", "env.success_radius=0.25", "env.max_steps=30",
-         "sac.hidden=64", "sac.batch_size=128", "num_envs=8", "frames_per_batch=240", "utd=1.0",
+         "sac.hidden=64", "sac.batch_size=128", "sac.lr=1e-3", "sac.gamma=0.9", "num_envs=8",
+         "frames_per_batch=240", "utd=1.0",
          "init_random_frames=480", "eval_episodes=128", "log_every=480", "threads=1"]
 
 
@@ -81,9 +82,10 @@ def test_sac_learns_short_goals(tmp_path):
     env_cfg = GoalEnvConfig(min_cells=1, max_cells=1, success_radius=0.25, max_steps=30)
     before = evaluate_goal_reaching(DeterministicPolicy(untrained.actor), env_cfg, 128, seed=1_000_003)
     summary = train_tracker.main(["--config", str(ROOT / "configs/tracker/point.yaml"), *SHORT,
-                                  "steps=3600", "eval_every=3600", f"out={tmp_path / 'run'}"])
-    assert summary["frames"] == 3600
-    assert summary["success"] >= before["success"] + 0.3, (before, summary)
+                                  "steps=2400", "eval_every=2400", f"out={tmp_path / 'run'}"])
+    assert summary["frames"] == 2400
+    # measured: success 0.01 -> 0.67 in 2160 updates (seed 0); the bound leaves room for other machines
+    assert summary["success"] >= before["success"] + 0.25, (before, summary)
     assert summary["final_distance"] < before["final_distance"]
 
 

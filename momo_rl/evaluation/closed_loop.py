@@ -46,7 +46,10 @@ __all__ = [
     "WaypointFollower",
     "add_arguments",
     "evaluate",
+    "grid_plans",
     "make_tracker",
+    "plot_executed",
+    "plot_realized_curves",
     "roll_out",
     "summarize_closed_loop",
 ]
@@ -204,8 +207,12 @@ def roll_out(
     goals: torch.Tensor,
     cfg: ClosedLoopConfig | None = None,
     device: str | torch.device = "cpu",
+    grid_map: Any | None = None,
 ) -> Rollouts:
-    """B rollouts at once: ``starts`` [B, g], ``waypoints`` [B, n, g], ``goals`` [B, g] (g: goal dims)."""
+    """B rollouts at once: ``starts`` [B, g], ``waypoints`` [B, n, g], ``goals`` [B, g] (g: goal dims).
+
+    ``grid_map`` (a loaded map) replaces ``env_cfg.map``.
+    """
     cfg = cfg or ClosedLoopConfig()
     cfg.validate()
     device = torch.device(device)
@@ -213,7 +220,7 @@ def roll_out(
     b = starts.shape[0]
     if b == 0:
         raise ValueError("no rollouts: starts is empty")
-    base = make_goal_env(env_cfg, b, sample_goals=False, device=device)
+    base = make_goal_env(env_cfg, b, sample_goals=False, device=device, grid_map=grid_map)
     follower = WaypointFollower(waypoints, goals, cfg.switch_radius, cfg.waypoint_steps, cfg.goal_radius)
     env = TransformedEnv(base, follower)
     t_max = cfg.max_steps
@@ -310,6 +317,64 @@ def summarize_closed_loop(
     return out
 
 
+# -- plots ----------------------------------------------------------------------------------------------
+
+def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch.Tensor, n_queries: int,
+                  deltas: Sequence[float], queries: int = 4, max_deltas: int = 6, title: str = "") -> Any:
+    """Planned waypoints (dots) and executed trajectories (lines) of a few queries, coloured by Δ."""
+    from matplotlib.colors import Normalize
+
+    from momo_rl.evaluation import plots
+
+    plt = plots.plt
+    k = len(deltas)
+    shown = min(queries, n_queries)
+    pick = np.unique(np.round(np.linspace(0, k - 1, min(max_deltas, k))).astype(int))
+    norm = Normalize(0.0, 1.0)
+    fig, axes = plt.subplots(1, shown, figsize=(3.6 * shown + 0.8, 3.8), squeeze=False)
+    pos, steps, wps = rollouts.positions.cpu().numpy(), rollouts.steps.cpu().numpy(), waypoints.cpu().numpy()
+    for i, ax in enumerate(axes.flat):
+        plots.draw_map(ax, grid_map)
+        for j in pick:
+            b = i * k + j
+            color = plots.DELTA_CMAP(norm(deltas[j]))
+            ax.plot(pos[b, : steps[b] + 1, 0], pos[b, : steps[b] + 1, 1], "-", color=color, lw=1.4, zorder=3)
+            ax.plot(wps[b, :, 0], wps[b, :, 1], "o", color=color, ms=3.0, mec="white", mew=0.4, zorder=4)
+        b0 = i * k
+        ax.plot(*pos[b0, 0], marker="o", color=plots.START_COLOR, ms=9, mec="black", zorder=5, ls="none")
+        ax.set_title(f"query {i}", fontsize=9)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=plots.DELTA_CMAP)
+    fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.85, pad=0.02).set_label("preference Δ")
+    fig.suptitle(title or "executed (lines) vs planned waypoints (dots)", fontsize=11)
+    return plots._save(fig, path)
+
+
+def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title: str = "") -> Any:
+    """Realised CVaR and steps to goal vs Δ, one line per (method, tracker), 95 % CI bands of the mean."""
+    from momo_rl.evaluation import plots
+
+    plt = plots.plt
+    fig, axes = plt.subplots(1, 3, figsize=(14.0, 3.8))
+    for i, (name, s) in enumerate(summaries.items()):
+        d = np.asarray(s["deltas"])
+        for ax, metric in zip(axes[:2], ("realized_cvar", "steps_to_goal")):
+            rows = list(s[metric]["by_delta"].values())
+            mean = np.array([r["mean"] for r in rows])
+            lo, hi = np.array([r["mean_ci"] for r in rows]).T
+            ax.plot(d, mean, "-o", ms=3, color=f"C{i}", label=name)
+            ax.fill_between(d, lo, hi, color=f"C{i}", alpha=0.18, lw=0)
+        rate = np.array([v["rate"] for v in s["success_by_delta"].values()])
+        axes[2].plot(d, rate, "-o", ms=3, color=f"C{i}", label=name)
+    for ax, label in zip(axes, ("realised CVaR_α", "steps to goal (failures: budget)",
+                                "success rate")):
+        ax.set_xlabel("preference Δ")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    return plots._save(fig, path)
+
+
 # -- the `evaluate --closed-loop` hook ---------------------------------------------------------------------
 
 
@@ -399,11 +464,105 @@ def evaluate(context: Any) -> dict[str, Any]:
         waypoints = plans[..., goal_index].reshape(q * k, plans.shape[2], len(goal_index))
         report["methods"][method] = {}
         for tname, tracker in trackers.items():
-            r = roll_out(tracker, env_cfg, starts, waypoints, goals, cfg, device=context.device)
+            r = roll_out(tracker, env_cfg, starts, waypoints, goals, cfg, context.device, context.grid_map)
             summary = summarize_closed_loop(r, q, context.deltas, n_boot=args.bootstrap, seed=args.seed)
             summary["wall_s"] = round(r.wall_s, 2)
             report["methods"][method][tname] = summary
             for key, value in r.numpy().items():
                 arrays[f"{method}/{tname}/{key}"] = value
+            if getattr(args, "plot_queries", 4) > 0:
+                plot_executed(context.out_dir / f"closed_loop_{method}_{tname}.png", context.grid_map, r,
+                              waypoints, q, context.deltas, queries=getattr(args, "plot_queries", 4),
+                              title=f"{method} plans, {tname} tracker, on {context.grid_map.name}")
     np.savez_compressed(context.out_dir / "closed_loop.npz", **arrays)
+    headline = ("spearman_delta_cvar", "min_success", "spearman_delta_steps")
+    report["table"] = {m: {t: {key: s[key] for key in headline} for t, s in per.items()}
+                       for m, per in report["methods"].items()}
+    curves = {f"{m}/{t}": s for m, per in report["methods"].items() for t, s in per.items()}
+    plot_realized_curves(context.out_dir / "closed_loop_curves.png", curves,
+                         title=f"{context.grid_map.name}: closed loop, {q} queries")
     return report
+
+
+# -- benchmark: `python -m momo_rl.evaluation.closed_loop [--tracker PATH]` -----------------------------
+
+
+def grid_plans(
+    grid_map: Any,
+    n_queries: int,
+    deltas: Sequence[float],
+    n_waypoints: int = 12,
+    seed: int = 0,
+    max_risk_weight: float = 10.0,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Oracle plans without a representation: the risk-weighted grid planner's cell path, Δ → weight
+    w = (1 − Δ)·max_risk_weight, subsampled to ``n_waypoints`` cell centres. Returns query-major
+    starts [Q·K, 2], waypoints [Q·K, n, 2], goals [Q·K, 2] (queries between cells ≥ 12 moves apart)."""
+    from policies.grid_planner import GridPlanner
+
+    weights = [(1.0 - float(d)) * max_risk_weight for d in deltas]
+    planner = GridPlanner(grid_map, weights)
+    rng = np.random.default_rng(seed)
+    g = planner.graph
+    far = np.argwhere(np.isfinite(g.distance) & (g.distance >= 12))
+    pairs = far[rng.choice(len(far), size=n_queries, replace=False)]
+    centers = grid_map.cell_centers()
+    starts, waypoints, goals = [], [], []
+    for s, t in pairs:
+        k = len(deltas)
+        paths = planner.paths(np.repeat(g.cells[[s]], k, 0), np.repeat(g.cells[[t]], k, 0), np.arange(k), rng)
+        for path in paths:
+            pick = np.linspace(0, len(path) - 1, n_waypoints + 2).round().astype(int)[1:-1]
+            waypoints.append(centers[path[pick, 0], path[pick, 1]])
+            starts.append(centers[path[0, 0], path[0, 1]])
+            goals.append(centers[path[-1, 0], path[-1, 1]])
+    as_t = lambda x: torch.as_tensor(np.stack(x), dtype=torch.float32)  # noqa: E731
+    return as_t(starts), as_t(waypoints), as_t(goals)
+
+
+def _bench(argv: Sequence[str] | None = None) -> None:
+    import json
+
+    from momo_rl.envs.maps import load_map
+
+    p = argparse.ArgumentParser(description="Closed-loop timing and sanity on oracle grid plans")
+    p.add_argument("--map", default="four_obstacles")
+    p.add_argument("--queries", type=int, default=100)
+    p.add_argument("--deltas", type=int, default=11)
+    p.add_argument("--tracker", action="append", default=["pd"], help="'pd' or a SAC tracker checkpoint")
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--device", default="cpu")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    deltas = np.linspace(0, 1, args.deltas).tolist()
+    tic = time.perf_counter()
+    starts, waypoints, goals = grid_plans(load_map(args.map), args.queries, deltas)
+    plan_s = time.perf_counter() - tic
+    env_cfg = GoalEnvConfig(map=args.map)
+    for spec in args.tracker:
+        r = roll_out(
+            make_tracker(spec, env_cfg, args.device), env_cfg, starts, waypoints, goals, device=args.device
+        )
+        s = summarize_closed_loop(r, args.queries, deltas, n_boot=1000)
+        print(
+            json.dumps(
+                {
+                    "tracker": spec,
+                    "map": args.map,
+                    "rollouts": len(starts),
+                    "plan_s": round(plan_s, 1),
+                    "rollout_s": round(r.wall_s, 1),
+                    "steps_run": r.costs.shape[1],
+                    "spearman_delta_cvar": s["spearman_delta_cvar"],
+                    "spearman_delta_steps": s["spearman_delta_steps"],
+                    "min_success": s["min_success"],
+                    "cvar_by_delta": [round(v["mean"], 3) for v in s["realized_cvar"]["by_delta"].values()],
+                    "steps_by_delta": [round(v["mean"], 1) for v in s["steps_to_goal"]["by_delta"].values()],
+                    "contact_rate": s["contact_rate"],
+                }
+            )
+        )
+
+
+if __name__ == "__main__":
+    _bench()
