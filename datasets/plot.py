@@ -133,7 +133,7 @@ def plot_dataset(
         ax.plot(*xy[-1], "x", ms=3.5, color=cmap(float(delta[i])))
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
     fig.colorbar(sm, ax=ax, fraction=0.046, pad=0.02, label="Δ (trajectory preference label)")
-    fig.colorbar(field, ax=ax, fraction=0.046, pad=0.10, label="per-step cost δ", location="left")
+    fig.colorbar(field, ax=ax, orientation="horizontal", fraction=0.04, pad=0.1, label="per-step cost δ")
     ax.set_aspect("equal")
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
