@@ -40,14 +40,19 @@ class ResidualMLP(nn.Module):
         return self.trunk(self.input(x), scales, shifts)
 
     def trunk(self, h: Tensor, scales: Sequence[Tensor] | None = None,
-              shifts: Sequence[Tensor] | None = None) -> Tensor:
+              shifts: Sequence[Tensor] | None = None, dtype: torch.dtype | None = None) -> Tensor:
         """Everything after the (Δ-independent) input layer; ``h`` is the input layer's pre-activation.
 
         A block has no nonlinearity between W1 and W2, so it applies their product W = W2 W1 (bias
         c = W2 b1 + b2): one [N, w]×[w, w] matmul per block instead of two, the residual added by the same
         addmm, and c folded into the FiLM shift (λ⊙(h + c) + β = λ⊙h + (β + λ⊙c)). The function and the
         gradients of W1, b1, W2, b2 are those of the two-layer block; only the rounding differs.
+        ``dtype`` (e.g. bfloat16) runs the whole trunk, weights and activations, in that precision.
         """
+        if dtype is not None:
+            h = h.to(dtype)
+            scales = None if scales is None else [s.to(dtype) for s in scales]
+            shifts = None if shifts is None else [s.to(dtype) for s in shifts]
         film = scales is not None
         if film and (len(scales) != self.num_sites or shifts is None or len(shifts) != self.num_sites):
             raise ValueError(f"FiLM needs {self.num_sites} scales and shifts")
@@ -65,9 +70,9 @@ class ResidualMLP(nn.Module):
 
         x = act(h)
         for inner, outer in zip(self.inner, self.outer):
-            weight = outer.weight @ inner.weight
-            bias = torch.addmv(outer.bias, outer.weight, inner.bias)
+            weight = (outer.weight @ inner.weight).to(h.dtype)
+            bias = torch.addmv(outer.bias, outer.weight, inner.bias).to(h.dtype)
             a = act(x) if (film and self.film_inner) else F.silu(x)
             flat = torch.addmm(x.reshape(-1, self.width), a.reshape(-1, self.width), weight.t())  # x + a Wᵀ
             x = act(flat.reshape(x.shape), bias)
-        return self.output(x)
+        return F.linear(x, self.output.weight.to(x.dtype), self.output.bias.to(x.dtype))

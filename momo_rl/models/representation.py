@@ -190,11 +190,9 @@ class MoMoRepresentation(Representation):
         h = _groups(self.encoder.input(future), group)  # [G, K, w]: future j's input layer, Δ-free
         sc = [_groups(s, group).unsqueeze(2) for s in scales]  # [G, K_i, 1, w]
         sh = [_groups(s, group).unsqueeze(2) for s in shifts]
-        if bf16:  # the approximation: the K² evaluations' activations and matmuls in bfloat16
-            h, sc, sh = h.bfloat16(), [s.bfloat16() for s in sc], [s.bfloat16() for s in sh]
-        with torch.autocast(device_type=h.device.type, dtype=torch.bfloat16, enabled=bf16):
-            psi_pair = self.encoder.trunk(h.unsqueeze(1), sc, sh)  # [G, K_i, K_j, d]
-        psi_pair = psi_pair.to(phi.dtype)
+        # bf16, the approximation: the K² evaluations' weights, activations and matmuls in bfloat16
+        psi_pair = self.encoder.trunk(h.unsqueeze(1), sc, sh, torch.bfloat16 if bf16 else None)
+        psi_pair = psi_pair.to(phi.dtype)  # [G, K_i, K_j, d]
         diff = _groups(phi, group).unsqueeze(2) - psi_pair
         logits = -0.5 * (diff * diff).sum(-1)  # [G, K_i, K_j]
         psi_f = torch.diagonal(psi_pair, dim1=1, dim2=2).transpose(1, 2).reshape(-1, self.latent_dim)
