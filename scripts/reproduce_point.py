@@ -44,7 +44,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
 
 from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
-from momo_rl.config import CONFIG_DIR, ConfigError, load_config  # noqa: E402
+from momo_rl.config import CONFIG_DIR, ConfigError, load_config, to_dict  # noqa: E402
 from momo_rl.evaluation.report import load_summary, write_report  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
@@ -104,6 +104,16 @@ def _rel(path: Path) -> str:
     return os.path.relpath(path) if Path(path).is_absolute() else str(path)
 
 
+def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in tree.items():
+        if isinstance(v, dict):
+            out.update(_flat(v, f"{prefix}{k}."))
+        else:
+            out[f"{prefix}{k}"] = v
+    return out
+
+
 class Pipeline:
     """Runs (or, dry, prints) the commands and keeps the provenance."""
 
@@ -159,11 +169,21 @@ class Pipeline:
                      *self.args.set]
         if self.args.no_progress:
             overrides.append("progress=false")
-        steps = load_config(train_repr.Config, files, overrides).steps
+        cfg = load_config(train_repr.Config, files, overrides)
+        steps = cfg.steps
         argv = [sys.executable, _rel(REPO_ROOT / "train_repr.py")]
         for f in files:
             argv += ["--config", _rel(f)]
         argv += overrides
+        if (run_dir / "config.json").exists():
+            # obs_dim is filled in from the dataset by train_repr; the rest must be what we ask for now.
+            stored = _flat(json.loads((run_dir / "config.json").read_text()))
+            wanted = _flat(to_dict(cfg))
+            differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k)
+                            and k.split(".")[0] not in train_repr.RESUMABLE_KEYS and k != "model.obs_dim")
+            if differ:
+                raise SystemExit(f"{run_dir} was trained with another config ({', '.join(differ)}): move it "
+                                 f"away or pass another --runs-dir")
         found = list_checkpoints(run_dir) if run_dir.exists() else []
         last = found[-1][0] if found else None
         key = f"{map_name}/{method}-s{seed}"

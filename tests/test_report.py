@@ -155,3 +155,22 @@ def test_reproduce_rejects_unknown_maps_and_methods() -> None:
         script.parse_args(["--maps", "moon"])
     with pytest.raises(SystemExit, match="unknown"):
         script.parse_args(["--methods", "momo,dqn"])
+
+
+def test_reproduce_refuses_a_run_trained_with_another_recipe(tmp_path, monkeypatch) -> None:
+    from momo_rl.config import CONFIG_DIR, load_config, to_dict
+
+    script = load_reproduce_script()
+    import train_repr  # importable once the script has put the repo root on sys.path
+
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "runs" / "point" / "contour" / "momo-s0"
+    overrides = ["model.kind=momo", "seed=0", "dataset=data/contour", f"out_dir={run.relative_to(tmp_path)}"]
+    cfg = to_dict(load_config(train_repr.Config, [CONFIG_DIR / "repr" / "contour.yaml"], overrides))
+    run.mkdir(parents=True)
+    (run / "config.json").write_text(json.dumps({**cfg, "steps": 7, "device": "cuda"}))  # resumable keys
+    args = ["--maps", "contour", "--methods", "momo", "--dry-run"]
+    assert script.main(args) == 0
+    (run / "config.json").write_text(json.dumps({**cfg, "batch_size": 3}))
+    with pytest.raises(SystemExit, match=r"another config \(batch_size\)"):
+        script.main(args)
