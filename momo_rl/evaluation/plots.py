@@ -105,10 +105,12 @@ def plot_plans(
             ax.axis("off")
             continue
         draw_map(ax, grid_map)
-        for j in pick:
+        # Widths shrink with Δ so that plans which coincide show as nested stripes, not one line.
+        widths = np.linspace(3.6, 1.2, len(pick))
+        for j, lw in zip(pick, widths):
             xy = np.concatenate([starts[i, None, :2], plans[i, j, :, :2], goals[i, None, :2]])
             color = cmap(norm(deltas[j]))
-            ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=1.6, alpha=0.9, zorder=3)
+            ax.plot(xy[:, 0], xy[:, 1], "-", color=color, lw=lw, alpha=0.95, zorder=3, solid_capstyle="round")
             ax.plot(
                 plans[i, j, :, 0], plans[i, j, :, 1], "o", color=color, ms=3.2, mec="white", mew=0.4, zorder=4
             )
