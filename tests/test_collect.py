@@ -161,3 +161,29 @@ def test_collect_starts_in_safe_cells_and_rejects_bad_config() -> None:
     for bad in (dict(risk_weights=[]), dict(risk_weights=[-1.0]), dict(n_agents=0), dict(task_max_risk=2.0)):
         with pytest.raises(ValueError):
             collect(m, CollectConfig(**bad), seed=0)
+
+
+@pytest.mark.parametrize(
+    ("name", "weights"),
+    [("four_obstacles", [0, 1, 4]), ("contour", [0, 2, 5, 12]), ("apartment", [0, 2, 10])],
+)
+def test_routes_differ_between_risk_levels_on_the_maps(name: str, weights: list[float]) -> None:
+    """NOTES §8: on a symmetric layout all levels took the same routes. Here a higher w_Δ must give
+    cell paths of lower summed risk for most start-goal pairs, and never higher."""
+    m = load_map(name)
+    planner = GridPlanner(m, weights)
+    g = planner.graph
+    rng = np.random.default_rng(0)
+    pool = np.flatnonzero(g.risk <= 0.0) if m.cost == "proximity" else np.arange(g.n_states)
+    s, t = rng.choice(pool, 200), rng.choice(pool, 200)
+    keep = g.distance[s, t] >= 4
+    s, t = s[keep], t[keep]
+    risk_of = dict(zip(map(tuple, g.cells.tolist()), g.risk.tolist()))
+    totals = []
+    for level in range(len(weights)):
+        paths = planner.paths(g.cells[s], g.cells[t], np.full(len(s), level), rng)
+        totals.append(np.array([sum(risk_of[tuple(c)] for c in p[:-1]) for p in paths]))
+    means = [x.mean() for x in totals]
+    assert all(a > b for a, b in zip(means, means[1:])), f"mean path risk per level: {means}"
+    assert (totals[-1] < totals[0] - 1e-6).mean() > 0.8
+    assert not (totals[-1] > totals[0] + 1e-6).any()

@@ -201,3 +201,9 @@ def test_k_agents_do_not_collide_with_each_other() -> None:
     assert data.ncon == 0
     x = data.qpos.reshape(3, 2)[:, 0]
     np.testing.assert_allclose(x, x[0], atol=1e-9)  # same force, same motion: no interaction
+
+
+def test_gymnasium_env_checker_passes() -> None:
+    from gymnasium.utils.env_checker import check_env
+
+    check_env(make_point_env("contour"), skip_render_check=True)

@@ -25,6 +25,7 @@ from momo_rl.envs.maps import GridMap, load_map
 AGENT_RADIUS = 0.1
 TIMESTEP = 0.01
 WALL_HALF_HEIGHT = 0.4
+MAX_SPEED = 100.0  # m/s, terminal speed of the motor (gear 100) against the joint damping (1)
 
 
 def point_mjcf(grid_map: GridMap, n_agents: int = 1) -> str:
@@ -111,8 +112,9 @@ class PointEnv(gymnasium.Env):
         self.model = point_model(self.grid_map, 1)
         self.data = mujoco.MjData(self.model)
         x0, x1, y0, y1 = self.grid_map.extent
-        lo = np.array([x0, y0, -np.inf, -np.inf], dtype=np.float32)
-        hi = np.array([x1, y1, np.inf, np.inf], dtype=np.float32)
+        # Speeds are bounded by the terminal speed under full force: gear 100 N / damping 1 N·s/m.
+        lo = np.array([x0, y0, -MAX_SPEED, -MAX_SPEED], dtype=np.float32)
+        hi = np.array([x1, y1, MAX_SPEED, MAX_SPEED], dtype=np.float32)
         self.observation_space = spaces.Box(lo, hi, dtype=np.float32)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(2,), dtype=np.float32)
         self.goal: np.ndarray | None = None
