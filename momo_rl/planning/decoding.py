@@ -77,9 +77,10 @@ def nearest_neighbours(
 class SupportIndex:
     """Exact nearest-neighbour search over one set of support embeddings [M, d_z].
 
-    ``backend="auto"`` on CPU with d_z ≤ 8 answers small queries (at most ``small_query_elements``
-    query × support distances, e.g. one 12-waypoint plan against 50k states) by brute force and builds
-    the KD-tree only for the first large one: a cold single query does not pay ≈ 15 ms of tree building.
+    ``backend="auto"`` on CPU with d_z ≤ 8 answers the first query by brute force when it is small (at
+    most ``small_query_elements`` query × support distances, e.g. one 12-waypoint plan against 50k
+    states) and builds the KD-tree at the next query or at a large one: a cold single query does not pay
+    ≈ 15 ms of tree building, repeated queries at the same Δ get the tree's ≈ 0.1 ms lookups.
     """
 
     def __init__(
@@ -106,15 +107,20 @@ class SupportIndex:
         self.chunk_elements = chunk_elements
         self.sqnorm = embeddings.square().sum(-1)
         self._tree: cKDTree | None = None
+        self._queried = False
 
     def __len__(self) -> int:
         return self.embeddings.shape[0]
 
     def query(self, latents: Tensor, k: int = 1) -> tuple[Tensor, Tensor]:
         """Indices [..., k] and squared distances [..., k] of the k nearest support rows, nearest first."""
-        small = self._tree is None and latents.numel() // max(latents.shape[-1], 1) * len(self) <= (
-            self.small_query_elements
+        # The first query at this Δ, if small, goes brute force; a second one means the Δ is in use
+        # (or the query is large): then the tree pays for itself.
+        small = self._tree is None and not self._queried
+        small = (
+            small and latents.numel() // max(latents.shape[-1], 1) * len(self) <= self.small_query_elements
         )
+        self._queried = True
         if self.backend == "torch" or small:
             return nearest_neighbours(latents, self.embeddings, k, self.sqnorm, self.chunk_elements)
         d = self.embeddings.shape[1]
