@@ -14,6 +14,7 @@ Writes results/benchmarks/train_step.json.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
 import sys
@@ -45,6 +46,16 @@ def linear_flops(cfg: ModelConfig, kind: str, batch: int) -> float:
     per_anchor = encoder + film + 2 * (cfg.embed_dim * cfg.lowrank_width + cfg.lowrank_width ** 2
                                        + cfg.lowrank_width * d_z * cfg.rank)
     return 2.0 * (batch * batch * trunk + batch * (per_anchor + d_in * w))
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
 
 
 def time_steps(step, n_warmup: int, n_timed: int, device: torch.device) -> tuple[float, float]:
@@ -126,8 +137,9 @@ def main() -> None:
             gflops.setdefault(kind, {})[str(batch)] = round(flops / (t / 1000) / 1e9, 2)
             print(f"{kind:>9}  B={batch:<4d} {t:9.2f} ms/step  (CPU {cpu_t:9.2f} ms)  "
                   f"{flops / 1e9:6.2f} GFLOP  {flops / (t / 1000) / 1e9:7.1f} GFLOP/s", flush=True)
-    machine = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
-               "torch": torch.__version__, "platform": platform.platform()}
+    machine = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
+               "torch": torch.__version__, "platform": platform.platform(),
+               "load_average_1min_at_end": round(os.getloadavg()[0], 2)}  # > cores: timings are disturbed
     if device.type == "cuda":
         machine["gpu"] = torch.cuda.get_device_name(device)
     result = {"machine": machine, "device": str(device), "ms_per_step": ms, "gflop_per_s": gflops,

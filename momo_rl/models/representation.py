@@ -20,12 +20,13 @@ from momo_rl.models.encoders import ResidualMLP
 def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
                 device: torch.device | str | None = None) -> Tensor:
     """Validate Δ ∈ [0, 1] and return it as [*batch_shape, 1] (a scalar or [...] or [..., 1] input)."""
-    d = torch.as_tensor(delta, dtype=torch.float32, device=device)
+    d = torch.as_tensor(delta, device=device)
     if not torch.is_floating_point(d):
         d = d.float()
-    if d.numel() and (torch.isnan(d).any() or (d < 0).any() or (d > 1).any()):
-        bad = d[torch.isnan(d) | (d < 0) | (d > 1)].flatten()[:5].tolist()
-        raise ValueError(f"preference Δ must lie in [0, 1] and not be NaN, got {bad}")
+    bad = ~((d >= 0) & (d <= 1))  # NaN fails both comparisons; one reduction, one host sync
+    if bad.any():
+        shown = d[bad].flatten()[:5].tolist()
+        raise ValueError(f"preference Δ must lie in [0, 1] and not be NaN, got {shown}")
     if batch_shape is None:
         return d if (d.dim() and d.shape[-1] == 1) else d.unsqueeze(-1)
     batch_shape = tuple(batch_shape)
