@@ -9,8 +9,8 @@ Setup (issue 4): a randomly initialised MoMo representation with the paper's arc
 (positions uniform over the free cells of four_obstacles, Gaussian velocities, Δ per 250-step trajectory),
 n = 12 waypoints.
 
-* cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, build the search index,
-  A_Δ and its solve, plan, decode (median over several fresh Δ).
+* cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, A_Δ and its solve, plan,
+  decode (median over several fresh Δ); ``cold_encode_support_ms`` is ψ_Δ(support) alone.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
@@ -109,6 +109,8 @@ def main() -> None:
     fresh = iter(np.linspace(0.01, 0.99, 64).tolist())
     planner.plan(start, goal, next(fresh))  # first-call overheads (allocator, lazy init) are not "cold cache"
     cold = statistics.median(timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(7))
+    with torch.no_grad():  # the share of "cold" that is the representation's own forward pass
+        encode = median_ms(lambda: rep.encode(obs, torch.tensor(0.5, device=device)), device, 3, warmup=1)
     warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
     batch = median_ms(lambda: planner.plan(starts, goals, 0.5), device, max(5, args.repeats // 5))
     batch_cold = statistics.median(
@@ -135,6 +137,7 @@ def main() -> None:
         "representation": "momo, random init, paper architecture (momo_rl.models)",
         "decoding_backend": planner.planner.support_index(0.5).backend,
         "cold_ms": round(cold, 3),
+        "cold_encode_support_ms": round(encode, 3),
         "warm_ms": round(warm, 3),
         "batch1000_ms": round(batch, 3),
         "batch1000_cold_ms": round(batch_cold, 3),
