@@ -70,18 +70,20 @@ def capture_rng_state(generators: Mapping[str, torch.Generator] | None = None) -
 
 def restore_rng_state(state: Mapping[str, Any],
                       generators: Mapping[str, torch.Generator] | None = None) -> None:
-    """Inverse of :func:`capture_rng_state`; a named generator missing from ``state`` is an error."""
+    """Inverse of :func:`capture_rng_state`; a named generator missing from ``state`` is an error.
+
+    RNG states are CPU byte tensors whatever ``map_location`` the checkpoint was loaded with."""
     random.setstate(_as_tuple(state["python"]))
     n = state["numpy"]
-    keys = n["keys"].numpy().astype(np.uint32)
+    keys = n["keys"].cpu().numpy().astype(np.uint32)
     np.random.set_state((n["name"], keys, n["pos"], n["has_gauss"], n["cached"]))  # noqa: NPY002
-    torch.set_rng_state(state["torch"])
+    torch.set_rng_state(state["torch"].cpu())
     if "cuda" in state and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all(state["cuda"])
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
     for name, gen in (generators or {}).items():
         if name not in state.get("generators", {}):
             raise CheckpointError(f"checkpoint has no state for the random generator {name!r}")
-        gen.set_state(state["generators"][name])
+        gen.set_state(state["generators"][name].cpu())
 
 
 def _as_tuple(x: Any) -> Any:
