@@ -203,6 +203,7 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
         ("--checkpoint {momo} --max-support 0", "--max-support must be >= 1"),
         ("", "at least one checkpoint"),
         ("--checkpoint {momo} --map contour", "not the dataset's map"),
+        ("--checkpoint {momo} --device tpu9", "--device 'tpu9'"),
     ],
 )
 def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
@@ -242,3 +243,11 @@ def test_closed_loop_flag_hands_the_open_loop_plans_to_the_tracker_hook(workspac
     closed = strict_json(out / "metrics.json")["closed_loop"]
     assert closed["protocol"]["queries"] == 2 and closed["protocol"]["deltas"] == [0.0, 1.0]
     assert "pd" in closed["methods"]["momo"]
+
+
+@pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")
+def test_cuda_device_without_cuda_is_a_clear_error(workspace, capsys) -> None:
+    rc = cli(
+        workspace, "--checkpoint {momo} --dataset {data} --device cuda", "--out", str(workspace["root"] / "c")
+    )
+    assert rc == 2 and "CUDA is not available" in capsys.readouterr().err

@@ -303,6 +303,12 @@ def _validate_args(args: argparse.Namespace) -> None:
         raise EvaluationError(
             "give at least one checkpoint: --checkpoint PATH, --checkpoints NAME=PATH or --ivi PATH"
         )
+    try:
+        device = torch.device(args.device)
+    except RuntimeError as e:
+        raise EvaluationError(f"--device {args.device!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise EvaluationError(f"--device {args.device}: CUDA is not available on this machine")
     if args.max_support is not None and args.max_support < 1:
         raise EvaluationError(f"--max-support must be >= 1, got {args.max_support}")
     for name in ("queries", "waypoints", "knn", "bootstrap"):
