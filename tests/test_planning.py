@@ -439,3 +439,36 @@ def test_starts_and_goals_off_the_map_or_in_obstacles_are_rejected() -> None:
         planner.plan(torch.tensor([[-0.5, 0.5, 0.0, 0.0]]), ok, 0.5)
     with pytest.raises(ValueError, match="goal 0 .* off the map"):
         planner.plan(ok, torch.tensor([[9.0, 0.0, 0.0, 0.0]]), 0.5)
+
+
+@pytest.mark.parametrize("kind", ["momo", "ivi", "ivi_sa", "pca_sa", "vip_sa"])
+def test_planner_with_the_project_representations(kind: str) -> None:
+    """The real models (momo_rl.models) through the planner equal a direct per-query computation."""
+    from momo_rl.models.config import ModelConfig
+    from momo_rl.models.representation import make_representation
+
+    torch.manual_seed(0)
+    rep = make_representation(ModelConfig(kind=kind, width=16, n_blocks=1, film_width=16, film_layers=1))
+    support_obs, support_delta = make_support(400)
+    if kind == "pca_sa":
+        rep.fit(support_obs, support_delta)
+    s0, sg = queries(3)
+    pref = torch.tensor([0.0, 0.6, 1.0])
+    waypoints, latents = MoMoPlanner(rep, support_obs, support_delta, n_waypoints=5).plan(s0, sg, pref)
+    with torch.no_grad():
+        for i in range(3):
+            d = pref[i].expand(1) if rep.conditioned else None
+            z0, zg = rep.encode(s0[i : i + 1], d)[0], rep.encode(sg[i : i + 1], d)[0]
+            if rep.plans_by == "interpolation":
+                z = z0 + torch.arange(1, 6)[:, None] / 6 * (zg - z0)
+            else:
+                A = rep.transition(pref[i].expand(1) if rep.conditioned else None).reshape(4, 4)
+                z = gauss_markov_waypoints(A.double(), z0.double(), zg.double(), 5, rep.norm_target).float()
+            torch.testing.assert_close(latents[i], z, rtol=1e-4, atol=1e-4)
+            if kind == "momo":
+                support_latent = rep.encode(support_obs, pref[i].expand(len(support_obs)))
+            elif kind == "ivi":
+                support_latent = rep.encode(support_obs, None)
+            else:
+                support_latent = rep.encode(support_obs, support_delta)
+            assert torch.equal(waypoints[i], brute_decode(latents[i], support_latent, support_obs))
