@@ -130,8 +130,11 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    cfg = parse_config(GenerateConfig, argv)
-    generate(cfg)
+    try:
+        generate(parse_config(GenerateConfig, argv))
+    except (ValueError, FileNotFoundError, FileExistsError) as e:  # bad input: say why, write nothing
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return 0
 
 

@@ -39,7 +39,7 @@ class PlotConfig:
     n_per_level: int = 25  # trajectories drawn per risk level
     stats_per_level: int = 3000  # trajectories per level used for the clearance statistics (sampled)
     seed: int = 0
-    dpi: int = 150
+    dpi: int = 110
 
 
 def dataset_map(ds: OfflineDataset) -> GridMap:
@@ -116,7 +116,7 @@ def plot_dataset(
 
     ax = axes[0]
     img, extent = cost_image(grid_map)
-    field = ax.imshow(img, extent=extent, origin="upper", cmap="YlOrBr", vmin=0, vmax=1.4)
+    field = ax.imshow(img, extent=extent, origin="upper", cmap="YlOrBr", vmin=0, vmax=1.3)
     occ = np.ma.masked_where(~grid_map.occupancy, np.ones(grid_map.shape))
     walls = matplotlib.colors.ListedColormap(["#2b2b33"])
     ax.imshow(occ, extent=extent, origin="upper", cmap=walls, interpolation="nearest")
@@ -133,7 +133,10 @@ def plot_dataset(
         ax.plot(*xy[-1], "x", ms=3.5, color=cmap(float(delta[i])))
     sm = plt.cm.ScalarMappable(cmap=cmap, norm=plt.Normalize(0, 1))
     fig.colorbar(sm, ax=ax, fraction=0.046, pad=0.02, label="Δ (trajectory preference label)")
-    fig.colorbar(field, ax=ax, orientation="horizontal", fraction=0.04, pad=0.1, label="per-step cost δ")
+    bar = fig.colorbar(
+        field, ax=ax, orientation="horizontal", fraction=0.04, pad=0.1, label="per-step cost δ"
+    )
+    bar.ax.set_xlim(0, 1)  # δ ≤ 1; the colour scale runs further so that δ = 1 stays distinct from the walls
     ax.set_aspect("equal")
     ax.set_xlim(extent[0], extent[1])
     ax.set_ylim(extent[2], extent[3])
@@ -160,6 +163,7 @@ def plot_dataset(
     ax.set_xlabel("Δ")
     ax.set_ylabel("density")
     ax.set_title("Δ per risk level (dashed: medians)")
+    ax.set_ylim(0, ax.get_ylim()[1] * 1.3)  # room for the legend
     ax.legend(fontsize=8, loc="upper left", framealpha=0.9)
 
     ax = axes[2]
@@ -187,6 +191,14 @@ def plot_dataset(
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(argv)
+    except (ValueError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+
+
+def _main(argv: list[str]) -> int:
     paths = [a for a in argv if "=" not in a]
     if len(paths) != 1:
         raise ConfigError("usage: datasets/plot.py DATASET_DIR [out=FILE.png] [split=train] [n_per_level=25]")

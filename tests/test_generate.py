@@ -105,6 +105,9 @@ def test_generate_cli_and_seed_reproducibility(tmp_path) -> None:
     assert ha == hb
     assert generate_mod.main([*args, f"out={a}", "seed=6", "overwrite=true"]) == 0
     assert json.loads((a / "meta.json").read_text())["content_hash"] != ha
+    assert generate_mod.main([*args, f"out={a}"]) == 2, "exists: refused with an error code"
+    assert generate_mod.main([*args, f"out={tmp_path / 'c'}", "alpha=0"]) == 2
+    assert not (tmp_path / "c").exists()
 
 
 def test_plot_writes_a_png(datasets, tmp_path, capsys) -> None:
@@ -113,6 +116,7 @@ def test_plot_writes_a_png(datasets, tmp_path, capsys) -> None:
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads(capsys.readouterr().out)
     assert len(summary["levels"]) == 4
+    assert plot_mod.main([f"out={out}"]) == 2  # no dataset given
     with pytest.raises(ConfigError):
-        plot_mod.main([f"out={out}"])
+        plot_mod._main([str(datasets["contour"]), "n_per_levle=3"])
     assert np.isfinite([r["mean_cost"] for r in summary["levels"]]).all()
