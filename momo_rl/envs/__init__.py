@@ -1,6 +1,7 @@
 """Maps, costs and the Point environment; importing this package registers the Gymnasium ids
 
 ``momo_rl/PointFourObstacles-v0``, ``momo_rl/PointContour-v0`` and ``momo_rl/PointApartment-v0``.
+Without importing it first, ``gymnasium.make("momo_rl.envs:momo_rl/PointContour-v0")`` imports it.
 """
 
 from __future__ import annotations
