@@ -52,7 +52,7 @@ SEGMENT_END = ("next", "segment_end")  # episode end, or the end of a collected 
 
 @dataclass
 class SACConfig:
-    hidden: int = 256
+    hidden: int = 128
     depth: int = 2
     gamma: float = 0.98
     tau: float = 0.005  # target network soft-update rate
@@ -69,14 +69,14 @@ class TrackerConfig:
 
     env: GoalEnvConfig = field(default_factory=GoalEnvConfig)
     sac: SACConfig = field(default_factory=SACConfig)
-    steps: int = 60_000  # environment frames in total (all agents)
+    steps: int = 40_000  # environment frames in total (all agents)
     num_envs: int = 16  # agents stepped together
     frames_per_batch: int = 400  # frames per collector batch (num_envs × rollout length)
-    utd: float = 0.25  # gradient updates per collected frame
+    utd: float = 1.0  # gradient updates per collected frame
     init_random_frames: int = 4_000  # uniform random actions first
     eval_every: int = 10_000  # frames between evaluations on fixed goals
     eval_episodes: int = 256
-    checkpoint_every: int = 20_000
+    checkpoint_every: int = 10_000
     keep_checkpoints: int = 2
     log_every: int = 2_000
     device: str = "cpu"

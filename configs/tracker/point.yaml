@@ -1,4 +1,8 @@
-# CPU recipe for the Point tracker (goal-conditioned SAC + HER): see train_tracker.py.
+# CPU recipe for the Point tracker (goal-conditioned SAC + HER, train_tracker.py), measured on
+# four_obstacles with seed 0: deterministic success on 256 fixed random goals 1-5 grid moves away
+# 0.80 @ 20k frames, 0.95 @ 30k, 0.97 @ 40k (2 shared CPU cores, threads=1).
+#   python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles seed=0 \
+#       out=runs/tracker/four_obstacles
 env:
   kind: point
   map: four_obstacles
@@ -9,16 +13,20 @@ env:
   max_steps: 100
   chain_goals: true
 sac:
-  hidden: 256
+  hidden: 128
   depth: 2
   gamma: 0.98
+  lr: 3.0e-4
   batch_size: 256
-steps: 60000
+  alpha_init: 0.1
+  her_ratio: 0.8
+steps: 40000
 num_envs: 16
 frames_per_batch: 400
-utd: 0.25
+utd: 1.0
 init_random_frames: 4000
 eval_every: 5000
 eval_episodes: 256
+checkpoint_every: 10000
 device: cpu
 threads: 1

@@ -62,6 +62,9 @@ class ClosedLoopConfig:
     goal_radius: float = 0.25  # metres: the rollout succeeds inside this distance of the goal
     max_steps: int = 1000  # step budget of a rollout
     alpha: float = 0.9  # CVaR level (use the dataset's)
+    # metres: > 0 feeds the tracker a point at most this far towards its waypoint (0: the waypoint itself);
+    # keeps far waypoints of a poor plan inside the SAC tracker's training range (goals <= ~2.5 m away)
+    lookahead: float = 1.0
 
     def validate(self) -> None:
         if not (self.switch_radius > 0 and self.goal_radius > 0):
@@ -70,6 +73,8 @@ class ClosedLoopConfig:
             raise ValueError(f"step budgets must be >= 1: {self.waypoint_steps}, {self.max_steps}")
         if not 0.0 < self.alpha < 1.0:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
+        if self.lookahead < 0:
+            raise ValueError(f"lookahead must be >= 0 (0: off), got {self.lookahead}")
 
 
 class WaypointFollower(Transform):
@@ -77,6 +82,8 @@ class WaypointFollower(Transform):
 
     ``waypoints`` [B, n, goal_dim] and ``goal`` [B, goal_dim] are in goal space (e.g. xy). Adds
     ``waypoint_index`` [B, 1] (n = heading for the goal) and sets ``terminated`` when the goal is reached.
+    ``lookahead`` > 0 hands the tracker a carrot at most that far along the straight line to its
+    waypoint, so a far waypoint stays inside the goal range the tracker was trained on.
     """
 
     def __init__(
@@ -86,6 +93,7 @@ class WaypointFollower(Transform):
         switch_radius: float,
         waypoint_steps: int,
         goal_radius: float,
+        lookahead: float = 0.0,
     ) -> None:
         super().__init__(in_keys=[], out_keys=["goal", "waypoint_index"])
         if (
@@ -102,6 +110,7 @@ class WaypointFollower(Transform):
             raise ValueError("waypoints or goal contain NaN/inf")
         self.targets = torch.cat([waypoints, goal[:, None]], dim=1)  # [B, n + 1, g]
         self.switch_radius, self.waypoint_steps, self.goal_radius = switch_radius, waypoint_steps, goal_radius
+        self.lookahead = lookahead
         b = goal.shape[0]
         self.index = torch.zeros(b, dtype=torch.long, device=goal.device)
         self.steps_on = torch.zeros(b, dtype=torch.long, device=goal.device)
@@ -113,12 +122,21 @@ class WaypointFollower(Transform):
     def _current(self) -> torch.Tensor:
         return self.targets[torch.arange(len(self.index), device=self.index.device), self.index]
 
+    def _fed(self, pos: torch.Tensor) -> torch.Tensor:
+        """The tracker's goal: the current target, or a carrot towards it (``lookahead``)."""
+        target = self._current()
+        if self.lookahead <= 0:
+            return target
+        step = target - pos
+        scale = (self.lookahead / step.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
+        return pos + step * scale
+
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         reset = tensordict.get("_reset", None) if tensordict is not None else None
         mask = torch.ones_like(self.index, dtype=torch.bool) if reset is None else reset.reshape(-1)
         self.index[mask] = 0
         self.steps_on[mask] = 0
-        tensordict_reset.set("goal", self._current().to(tensordict_reset.device))
+        tensordict_reset.set("goal", self._fed(tensordict_reset.get("achieved_goal")))
         tensordict_reset.set("waypoint_index", self.index[:, None].clone())
         return tensordict_reset
 
@@ -132,7 +150,7 @@ class WaypointFollower(Transform):
         self.steps_on[advance] = 0
         at_goal = (pos - self.targets[:, -1]).norm(dim=-1) <= self.goal_radius
         arrived = (self.index == self.n_waypoints) & at_goal
-        next_tensordict.set("goal", self._current())
+        next_tensordict.set("goal", self._fed(pos))
         next_tensordict.set("waypoint_index", self.index[:, None].clone())
         terminated = next_tensordict.get("terminated") | arrived[:, None]
         next_tensordict.set("terminated", terminated)
@@ -221,7 +239,8 @@ def roll_out(
     if b == 0:
         raise ValueError("no rollouts: starts is empty")
     base = make_goal_env(env_cfg, b, sample_goals=False, device=device, grid_map=grid_map)
-    follower = WaypointFollower(waypoints, goals, cfg.switch_radius, cfg.waypoint_steps, cfg.goal_radius)
+    follower = WaypointFollower(waypoints, goals, cfg.switch_radius, cfg.waypoint_steps, cfg.goal_radius,
+                                cfg.lookahead)
     env = TransformedEnv(base, follower)
     t_max = cfg.max_steps
     positions = torch.zeros(b, t_max + 1, base.goal_dim, device=device)
@@ -319,9 +338,14 @@ def summarize_closed_loop(
 
 # -- plots ----------------------------------------------------------------------------------------------
 
-def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch.Tensor, n_queries: int,
-                  deltas: Sequence[float], queries: int = 4, max_deltas: int = 6, title: str = "") -> Any:
-    """Planned waypoints (dots) and executed trajectories (lines) of a few queries, coloured by Δ."""
+def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch.Tensor, goals: torch.Tensor,
+                  n_queries: int, deltas: Sequence[float], queries: int = 4, max_deltas: int = 6,
+                  title: str = "") -> Any:
+    """Planned waypoints (dots) and executed trajectories (lines) of a few queries, coloured by Δ.
+
+    Rollouts, ``waypoints`` [Q·K, n, ≥2] and ``goals`` [Q·K, ≥2] are query-major (see
+    :func:`summarize_closed_loop`); a failed rollout ends in a cross.
+    """
     from matplotlib.colors import Normalize
 
     from momo_rl.evaluation import plots
@@ -333,6 +357,7 @@ def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch
     norm = Normalize(0.0, 1.0)
     fig, axes = plt.subplots(1, shown, figsize=(3.6 * shown + 0.8, 3.8), squeeze=False)
     pos, steps, wps = rollouts.positions.cpu().numpy(), rollouts.steps.cpu().numpy(), waypoints.cpu().numpy()
+    success, gxy = rollouts.success.cpu().numpy(), goals.cpu().numpy()
     for i, ax in enumerate(axes.flat):
         plots.draw_map(ax, grid_map)
         for j in pick:
@@ -340,8 +365,11 @@ def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch
             color = plots.DELTA_CMAP(norm(deltas[j]))
             ax.plot(pos[b, : steps[b] + 1, 0], pos[b, : steps[b] + 1, 1], "-", color=color, lw=1.4, zorder=3)
             ax.plot(wps[b, :, 0], wps[b, :, 1], "o", color=color, ms=3.0, mec="white", mew=0.4, zorder=4)
+            if not success[b]:
+                ax.plot(*pos[b, steps[b], :2], marker="x", color=color, ms=7, mew=2, zorder=5, ls="none")
         b0 = i * k
         ax.plot(*pos[b0, 0], marker="o", color=plots.START_COLOR, ms=9, mec="black", zorder=5, ls="none")
+        ax.plot(*gxy[b0, :2], marker="*", color=plots.GOAL_COLOR, ms=14, mec="black", zorder=5, ls="none")
         ax.set_title(f"query {i}", fontsize=9)
     sm = plt.cm.ScalarMappable(norm=norm, cmap=plots.DELTA_CMAP)
     fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.85, pad=0.02).set_label("preference Δ")
@@ -409,6 +437,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument(
         "--max-steps", type=int, default=ClosedLoopConfig.max_steps, help="step budget per rollout"
     )
+    g.add_argument(
+        "--lookahead",
+        type=float,
+        default=ClosedLoopConfig.lookahead,
+        help="metres: feed the tracker a carrot at most this far towards its waypoint (0: the waypoint)",
+    )
 
 
 def evaluate(context: Any) -> dict[str, Any]:
@@ -424,6 +458,7 @@ def evaluate(context: Any) -> dict[str, Any]:
         goal_radius=getattr(args, "goal_radius", ClosedLoopConfig.goal_radius),
         max_steps=getattr(args, "max_steps", ClosedLoopConfig.max_steps),
         alpha=alpha,
+        lookahead=getattr(args, "lookahead", ClosedLoopConfig.lookahead),
     )
     try:
         cfg.validate()
@@ -472,7 +507,7 @@ def evaluate(context: Any) -> dict[str, Any]:
                 arrays[f"{method}/{tname}/{key}"] = value
             if getattr(args, "plot_queries", 4) > 0:
                 plot_executed(context.out_dir / f"closed_loop_{method}_{tname}.png", context.grid_map, r,
-                              waypoints, q, context.deltas, queries=getattr(args, "plot_queries", 4),
+                              waypoints, goals, q, context.deltas, queries=getattr(args, "plot_queries", 4),
                               title=f"{method} plans, {tname} tracker, on {context.grid_map.name}")
     np.savez_compressed(context.out_dir / "closed_loop.npz", **arrays)
     headline = ("spearman_delta_cvar", "min_success", "spearman_delta_steps")
