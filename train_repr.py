@@ -23,6 +23,8 @@ import dataclasses
 import os
 import random
 import shutil
+import signal
+import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -192,6 +194,30 @@ def start_wandb(cfg: Config, run_dir: Path):
                       name=run_dir.name, resume="allow")
 
 
+class StopRequest:
+    """SIGINT / SIGTERM ask the loop to stop at the next step boundary, where it saves a checkpoint that
+    resumes exactly; a second SIGINT interrupts at once."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._previous: dict[int, object] = {}
+
+    def _handle(self, signum, frame) -> None:
+        if self.requested and signum == signal.SIGINT:
+            raise KeyboardInterrupt
+        self.requested = True
+
+    def __enter__(self) -> StopRequest:
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc) -> None:
+        for sig, handler in self._previous.items():
+            signal.signal(sig, handler)
+
+
 def main(cfg: Config, stop_after: int | None = None) -> Path:
     """Train and return the run directory. ``stop_after`` ends this call after that many steps without a
     final checkpoint, as if the process had been killed (used by the resume test)."""
@@ -280,41 +306,45 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     window_start, window_steps, t0 = time.perf_counter(), 0, time.perf_counter()
     bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{kind}", dynamic_ncols=True)
     steps_this_call = 0
-    while step < cfg.steps:
-        batch = sampler.sample()
-        objective, logged = step_loss(batch)
-        optimizer.zero_grad(set_to_none=True)
-        objective.backward()
-        if cfg.grad_clip > 0:
-            torch.nn.utils.clip_grad_norm_(clipped, cfg.grad_clip)
-        optimizer.step()
-        step += 1
-        steps_this_call += 1
-        window_steps += 1
-        sums += logged
+    with StopRequest() as stop:
+        while step < cfg.steps:
+            batch = sampler.sample()
+            objective, logged = step_loss(batch)
+            optimizer.zero_grad(set_to_none=True)
+            objective.backward()
+            if cfg.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(clipped, cfg.grad_clip)
+            optimizer.step()
+            step += 1
+            steps_this_call += 1
+            window_steps += 1
+            sums += logged
 
-        if step % cfg.log_every == 0 or step == cfg.steps:
-            now = time.perf_counter()
-            mean = (sums / window_steps).tolist()
-            row = {"step": step, "loss": mean[0], "l2": mean[2],
-                   "accuracy": mean[1] if kind != "vip_sa" else "",
-                   "multiplier": float(dual.multiplier) if uses_dual else "",
-                   "steps_per_s": window_steps / (now - window_start), "elapsed_s": now - t0}
-            writer.writerow(row)
-            metrics_file.flush()
-            if wandb_run is not None:
-                wandb_run.log({k: v for k, v in row.items() if v != ""}, step=step)
-            bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
-                            sps=f"{row['steps_per_s']:.1f}")
-            sums.zero_()
-            window_start, window_steps = now, 0
-        bar.update(1)
-        if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-            save(step)
-        if stop_after is not None and steps_this_call >= stop_after:
-            bar.close()
-            metrics_file.close()
-            return run_dir
+            if step % cfg.log_every == 0 or step == cfg.steps:
+                now = time.perf_counter()
+                mean = (sums / window_steps).tolist()
+                row = {"step": step, "loss": mean[0], "l2": mean[2],
+                       "accuracy": mean[1] if kind != "vip_sa" else "",
+                       "multiplier": float(dual.multiplier) if uses_dual else "",
+                       "steps_per_s": window_steps / (now - window_start), "elapsed_s": now - t0}
+                writer.writerow(row)
+                metrics_file.flush()
+                if wandb_run is not None:
+                    wandb_run.log({k: v for k, v in row.items() if v != ""}, step=step)
+                bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
+                                sps=f"{row['steps_per_s']:.1f}")
+                sums.zero_()
+                window_start, window_steps = now, 0
+            bar.update(1)
+            if step % cfg.checkpoint_every == 0 and step < cfg.steps:
+                save(step)
+            if stop.requested:
+                save(step)
+                print(f"\nstopped at step {step}; checkpoint saved, continue with resume=true")
+            if stop.requested or (stop_after is not None and steps_this_call >= stop_after):
+                bar.close()
+                metrics_file.close()
+                return run_dir
 
     bar.close()
     metrics_file.close()

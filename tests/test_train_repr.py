@@ -202,3 +202,31 @@ def test_norm_constraint_on_a_point_dataset(point_dataset, tmp_path):
     assert all(r["l2"] < 1000 for r in rows)
     lam = [r["multiplier"] for r in rows]
     assert lam[0] < 1e-3 and all(b < a for a, b in zip(lam, lam[1:]))
+
+
+def test_sigterm_stops_at_a_step_boundary_with_an_exact_checkpoint(datasets, tmp_path):
+    import os
+    import signal
+    import threading
+    import time
+
+    part = tmp_path / "part"
+
+    def terminate_once_running():
+        while not (part / "metrics.csv").exists() or (part / "metrics.csv").read_text().count("\n") < 2:
+            time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGTERM)
+
+    before = signal.getsignal(signal.SIGTERM)
+    killer = threading.Thread(target=terminate_once_running, daemon=True)
+    killer.start()
+    train_repr.main(_cfg(datasets[0], part, "model.kind=ivi", "steps=1000000", "checkpoint_every=100000"))
+    killer.join(timeout=10)
+    stopped = load_checkpoint(part).step
+    assert 5 <= stopped < 1000000
+    total = f"steps={stopped + 7}"
+    resumed = train_repr.main(_cfg(datasets[0], part, "model.kind=ivi", total, "resume=true"))
+    full = train_repr.main(_cfg(datasets[0], tmp_path / "full", "model.kind=ivi", total))
+    a, b = _weights(full), _weights(resumed)
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
