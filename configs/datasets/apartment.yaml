@@ -4,6 +4,7 @@
 map: apartment
 out: data/apartment
 seed: 0
+workers: 2                 # processes (the data do not depend on it)
 alpha: 0.9
 scaler: quantile
 held_fraction: 0.1

@@ -3,6 +3,7 @@
 map: four_obstacles
 out: data/four_obstacles
 seed: 0
+workers: 2                 # processes (the data do not depend on it)
 alpha: 0.9
 scaler: quantile
 held_fraction: 0.1
