@@ -50,6 +50,9 @@ def test_cell_convention_and_is_free() -> None:
     assert np.array_equal(m.xy_to_cell(c), rc)
     assert np.array_equal(m.is_free(c), ~m.occupancy)
     assert not m.is_free(np.array([100.0, 0.0]))
+    ct = torch.as_tensor(c, dtype=torch.float32)
+    assert torch.equal(m.xy_to_cell(ct), torch.as_tensor(rc)) and m.xy_to_cell(ct).dtype == torch.int64
+    assert torch.equal(m.is_free(ct), torch.as_tensor(~m.occupancy))
 
 
 def test_obstacle_distance_matches_brute_force_numpy_and_torch() -> None:

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 import yaml
 
 from momo_rl.config import CONFIG_DIR
@@ -102,20 +103,31 @@ class GridMap:
         y = h * s / 2 - (np.arange(h) + 0.5) * s
         return np.stack(np.broadcast_arrays(x[None, :], y[:, None]), axis=-1)
 
-    def xy_to_cell(self, xy: Any) -> np.ndarray:
-        """[..., 2] world positions -> [..., 2] int (row, col); may lie outside the grid."""
-        xy = np.asarray(xy, dtype=np.float64)
+    def xy_to_cell(self, xy: Any) -> Any:
+        """[..., 2] world positions -> [..., 2] int64 (row, col); may lie outside the grid.
+
+        A torch tensor gives a tensor on its device, anything else a numpy array.
+        """
         h, w = self.shape
         s = self.cell_size
+        if isinstance(xy, torch.Tensor):
+            xy = xy.double()
+            col = torch.floor((xy[..., 0] + w * s / 2) / s)
+            row = torch.floor((h * s / 2 - xy[..., 1]) / s)
+            return torch.stack([row, col], dim=-1).long()
+        xy = np.asarray(xy, dtype=np.float64)
         col = np.floor((xy[..., 0] + w * s / 2) / s)
         row = np.floor((h * s / 2 - xy[..., 1]) / s)
         return np.stack([row, col], axis=-1).astype(np.int64)
 
-    def is_free(self, xy: Any) -> np.ndarray:
+    def is_free(self, xy: Any) -> Any:
         """[...] bool: the position lies in a free cell (outside the grid counts as blocked)."""
         rc = self.xy_to_cell(xy)
         h, w = self.shape
         inside = (rc[..., 0] >= 0) & (rc[..., 0] < h) & (rc[..., 1] >= 0) & (rc[..., 1] < w)
+        if isinstance(rc, torch.Tensor):
+            occ = torch.as_tensor(self.occupancy, device=rc.device)
+            return inside & ~occ[rc[..., 0].clamp(0, h - 1), rc[..., 1].clamp(0, w - 1)]
         r = np.clip(rc[..., 0], 0, h - 1)
         c = np.clip(rc[..., 1], 0, w - 1)
         return inside & ~self.occupancy[r, c]
