@@ -1,7 +1,8 @@
 """Batched data collection: K Point agents in one MuJoCo model follow risk-weighted grid plans.
 
 Each trajectory draws a start and a goal (random positions in two free cells at least
-``min_cell_distance`` BFS hops apart) and a risk level (balanced: trajectory i gets level i mod L),
+``min_cell_distance`` BFS hops apart, optionally only cells of low cost: ``task_max_risk``) and a risk
+level (balanced: trajectory i gets level i mod L),
 plans a cell path with :class:`~policies.grid_planner.GridPlanner` under that level's w_Δ, and tracks it
 with the stochastic PD controller. It ends on reaching the goal (within ``goal_radius``) or at
 ``max_steps`` (such truncated trajectories are dropped unless ``keep_truncated``). An agent that finishes
@@ -10,7 +11,8 @@ is restarted at once on a new trajectory, so every physics step advances K traje
 Output (the DESIGN layout): a flat TensorDict [N] with ``observation``, ``action``,
 ``("next", "observation")``, ``("next", "cost")`` [N, 1], ``("next", "done")`` [N, 1] and ``episode`` [N]
 (0..E−1, trajectories contiguous and in time order), and ``risk_level`` [E] (index into the weights).
-The result is a deterministic function of (map, config, seed, workers).
+The result is a deterministic function of (map, config, seed); the number of worker processes does not
+change it (each chunk of ``chunk_trajectories`` has its own seed).
 """
 
 from __future__ import annotations
