@@ -73,6 +73,7 @@ class Config:
     device: str = "cpu"
     threads: int = 0  # torch.set_num_threads (0: torch's default)
     compile: bool = False  # torch.compile the loss (pays a one-off compile time)
+    compile_mode: str = "default"  # torch.compile mode: default | reduce-overhead | max-autotune ...
     log_every: int = 100
     checkpoint_every: int = 5000
     keep_checkpoints: int = 2  # most recent checkpoints kept (0: all)
@@ -100,7 +101,7 @@ class Config:
 
 
 # Keys a resumed run may change; anything else must match the checkpoint (model, loss, data, optimiser).
-RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "compile", "log_every",
+RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "compile", "compile_mode", "log_every",
                   "checkpoint_every", "keep_checkpoints", "progress", "wandb", "wandb_project", "wandb_mode",
                   "verify_dataset", "out_dir", "dataset")
 METRICS = ("step", "loss", "accuracy", "l2", "multiplier", "steps_per_s", "elapsed_s")
@@ -245,7 +246,8 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     groups = [{"params": list(model.parameters())}]
     if uses_dual:
         groups.append({"params": list(dual.parameters()), "lr": cfg.loss.dual_lr or cfg.lr})
-    optimizer = torch.optim.Adam(groups, lr=cfg.lr) if model.trainable else None
+    # fused Adam on CUDA: one kernel for the update instead of one per parameter group and op
+    optimizer = torch.optim.Adam(groups, lr=cfg.lr, fused=device.type == "cuda") if model.trainable else None
     clipped = list(model.parameters()) + (list(dual.parameters()) if cfg.clip_dual and uses_dual else [])
     if kind == "vip_sa":
         sampler = VIPSampler(dataset, cfg.batch_size, device, cfg.seed)
@@ -296,7 +298,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
                                              cfg.loss.convention, cfg.loss.negatives_group, cfg.loss.bf16)
         return loss + dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
 
-    step_loss = torch.compile(loss_fn) if cfg.compile else loss_fn
+    step_loss = torch.compile(loss_fn, mode=cfg.compile_mode) if cfg.compile else loss_fn
     writer, metrics_file = open_metrics(run_dir / "metrics.csv", step)
     wandb_run = start_wandb(cfg, run_dir)
 

@@ -75,11 +75,12 @@ def time_steps(step, n_warmup: int, n_timed: int, device: torch.device) -> tuple
     return 1000 * statistics.median(wall), 1000 * statistics.median(cpu)
 
 
-def make_step(kind: str, batch: int, device: torch.device, compile_loss: bool, loss_cfg: LossConfig):
+def make_step(kind: str, batch: int, device: torch.device, compile_loss: bool, loss_cfg: LossConfig,
+              compile_mode: str = "default"):
     cfg = ModelConfig(kind="ivi" if kind == "ivi" else "momo")
     model = make_representation(cfg, device=device)
     dual = NormConstraint(cfg.norm_target, loss_cfg.dual_init, device=device)
-    opt = torch.optim.Adam([*model.parameters(), *dual.parameters()], lr=3e-4)
+    opt = torch.optim.Adam([*model.parameters(), *dual.parameters()], lr=3e-4, fused=device.type == "cuda")
     g = torch.Generator(device="cpu").manual_seed(0)
     anchor = torch.randn(batch, cfg.obs_dim, generator=g).to(device)
     future = (anchor + 0.1 * torch.randn(batch, cfg.obs_dim, generator=g)).to(device)
@@ -93,7 +94,7 @@ def make_step(kind: str, batch: int, device: torch.device, compile_loss: bool, l
                                        loss_cfg.bf16)
         return loss + dual(l2)
 
-    fn = torch.compile(loss_fn) if (compile_loss and kind != "reference") else loss_fn
+    fn = torch.compile(loss_fn, mode=compile_mode) if (compile_loss and kind != "reference") else loss_fn
 
     def step():
         opt.zero_grad(set_to_none=True)
@@ -114,6 +115,7 @@ def main() -> None:
     ap.add_argument("--reference-steps", type=int, default=2)
     ap.add_argument("--threads", type=int, default=0, help="torch.set_num_threads (0: leave as is)")
     ap.add_argument("--compile", action="store_true", help="torch.compile the loss of momo and ivi")
+    ap.add_argument("--compile-mode", default="default", help="torch.compile mode (e.g. reduce-overhead)")
     ap.add_argument("--bf16", action="store_true", help="the bf16 approximation of the pairwise encoding")
     ap.add_argument("--negatives-group", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "results" / "benchmarks" / "train_step.json"))
@@ -128,7 +130,7 @@ def main() -> None:
     for kind in args.kinds:
         for batch in args.batch:
             torch.manual_seed(0)
-            step, cfg = make_step(kind, batch, device, args.compile, loss_cfg)
+            step, cfg = make_step(kind, batch, device, args.compile, loss_cfg, args.compile_mode)
             n = args.reference_steps if kind == "reference" else args.steps
             t, cpu_t = time_steps(step, n_warmup=1 if kind == "reference" else 3, n_timed=n, device=device)
             flops = 3 * linear_flops(cfg, "ivi" if kind == "ivi" else "momo", batch)
@@ -144,7 +146,8 @@ def main() -> None:
         machine["gpu"] = torch.cuda.get_device_name(device)
     result = {"machine": machine, "device": str(device), "ms_per_step": ms, "gflop_per_s": gflops,
               "cpu_ms_per_step": cpu_ms,
-              "options": {"compile": args.compile, "bf16": args.bf16, "negatives_group": args.negatives_group,
+              "options": {"compile": args.compile, "compile_mode": args.compile_mode, "bf16": args.bf16,
+                          "negatives_group": args.negatives_group,
                           "timed_steps": args.steps, "statistic": "median"},
               "command": "python benchmarks/bench_train_step.py " + " ".join(
                   sys.argv[1:])}
