@@ -26,7 +26,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
-from momo_rl.envs.costs import obstacle_distance, risk_cost
+from momo_rl.envs.costs import risk_cost
 from momo_rl.envs.maps import GridMap, load_map
 from momo_rl.envs.point import AGENT_RADIUS, point_model
 from policies.grid_planner import GridPlanner
@@ -277,12 +277,3 @@ def collect(
     stats.transitions = n
     stats.trajectories = len(risk_level)
     return td, risk_level, stats
-
-
-def trajectory_clearance(td: TensorDict, grid_map: GridMap) -> torch.Tensor:
-    """[E] mean obstacle distance d_o over each trajectory's next states."""
-    xy = td["next", "observation"][:, :2].double().cpu().numpy()
-    d = torch.as_tensor(obstacle_distance(xy, grid_map))
-    ep = td["episode"].cpu()
-    n_ep = int(ep.max()) + 1
-    return torch.zeros(n_ep, dtype=d.dtype).index_add_(0, ep, d) / torch.bincount(ep, minlength=n_ep)
