@@ -56,7 +56,8 @@ REPLAY_KEYS = ["observation", "goal", "achieved_goal", "action",
                                        "truncated", "segment_end")]]
 # Settings that may change when a run is resumed: they do not change what is being learnt.
 RESUMABLE = ["steps", "resume", "overwrite", "wandb", "device", "threads", "out", "eval_every",
-             "eval_episodes", "checkpoint_every", "keep_checkpoints", "log_every", "target_success"]
+             "eval_episodes", "checkpoint_every", "keep_checkpoints", "log_every", "target_success",
+             "save_replay"]
 CSV_FIELDS = ["frames", "updates", "wall_s", "loss_actor", "loss_qvalue", "alpha", "entropy", "train_success",
               "eval_success", "eval_steps", "eval_final_distance"]
 
@@ -129,8 +130,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
     def save(step: int, last_eval: dict[str, float]) -> None:
         extra = {"dims": dims, "updates": updates, "eval": last_eval}
-        with atomic_directory(out / "replay", overwrite=True) as tmp:
-            buffer.dumps(tmp)
+        if cfg.save_replay:
+            with atomic_directory(out / "replay", overwrite=True) as tmp:
+                buffer.dumps(tmp)
         save_checkpoint(checkpoint_path(out, step), kind=TRACKER_KIND, step=step, config=to_dict(cfg),
                         state={"agent": agent, "actor": agent.actor, "optim": agent.optimizer_state()},
                         rng=capture_rng_state(), extra=extra)

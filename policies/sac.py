@@ -86,6 +86,7 @@ class TrackerConfig:
     resume: bool = False  # continue from the latest checkpoint in ``out``
     overwrite: bool = False  # replace an existing ``out`` when not resuming
     wandb: bool = False  # also log to wandb, offline
+    save_replay: bool = True  # dump the replay buffer beside the checkpoints (exact resume; ~1.3 kB/frame)
     target_success: float = 0.0  # stop early once an evaluation reaches this success rate (0: never)
 
     def validate(self) -> None:
