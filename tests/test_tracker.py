@@ -119,3 +119,27 @@ def test_checkpoint_roundtrip_resume_and_refusals(tmp_path):
     assert frames == sorted(frames) and frames[-1] == 1440 and 960 in frames
     with pytest.raises(ConfigError):
         train_tracker.main([*base, "steps=960", "env.no_such_key=1"])
+
+
+def test_batched_simulator_matches_the_gymnasium_env():
+    """K agents in one model move exactly like the single-agent Gymnasium env (same info signals)."""
+    import numpy as np
+
+    from momo_rl.envs import make_point_env
+    from policies.goal_env import PointSimulator
+
+    gym_env = make_point_env("four_obstacles")
+    sim = PointSimulator(gym_env.grid_map, 3)
+    rng = np.random.default_rng(0)
+    free_centers = gym_env.grid_map.cell_centers()[~gym_env.grid_map.occupancy]
+    starts = np.random.default_rng(1).permutation(free_centers)[:3]
+    sim.reset(np.arange(3), starts)
+    obs, _ = gym_env.reset(options={"start": starts[1]})
+    for _ in range(60):
+        actions = rng.uniform(-1, 1, size=(3, 2))
+        sim.step(actions)
+        obs, _, _, _, info = gym_env.step(actions[1])
+        np.testing.assert_allclose(sim.observation()[1], obs, atol=1e-5)
+        cost, dist, contact = sim.safety()
+        assert cost[1] == pytest.approx(info["cost"], abs=1e-6) and contact[1] == info["contact"]
+        assert dist[1] == pytest.approx(info["obstacle_distance"], abs=1e-6)
