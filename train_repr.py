@@ -47,7 +47,7 @@ from momo_rl.checkpoint import (
 )
 from momo_rl.config import REPO_ROOT, parse_config, to_dict
 from momo_rl.data.dataset import OfflineDataset, load_dataset
-from momo_rl.data.sampler import PairSampler
+from momo_rl.data.sampler import PairSampler, VIPSampler
 from momo_rl.io import ExistsError, atomic_write_json
 from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
 from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
@@ -132,31 +132,6 @@ def seed_everything(seed: int) -> None:
     random.seed(seed)
     np.random.seed(seed)  # noqa: NPY002 (seed the legacy global state other code may draw from)
     torch.manual_seed(seed)
-
-
-class VIPSampler:
-    """VIP tuples (o_0, o, o', g) from one trajectory each: o uniform over steps t, o_0 uniform in the
-    trajectory's steps 0..t, o' the next observation, g the next observation of a step uniform in t..end."""
-
-    def __init__(self, dataset: OfflineDataset, batch_size: int, device: torch.device, seed: int):
-        self.device, self.batch_size = device, batch_size
-        td = dataset.td
-        self.obs = td["observation"].as_subclass(torch.Tensor).to(device)
-        self.next_obs = td["next", "observation"].as_subclass(torch.Tensor).to(device)
-        self.delta = td["delta"].as_subclass(torch.Tensor).to(device)
-        start, length = dataset.traj["start"].long(), dataset.traj["length"].long()
-        self.first = torch.repeat_interleave(start, length).to(device)
-        self.last = torch.repeat_interleave(start + length - 1, length).to(device)
-        self.generator = torch.Generator(device=device).manual_seed(seed)
-
-    def sample(self) -> dict[str, torch.Tensor]:
-        g, B = self.generator, self.batch_size
-        t = torch.randint(self.obs.shape[0], (B,), generator=g, device=self.device)
-        u = torch.rand(2, B, generator=g, device=self.device)
-        first = self.first[t] + (u[0] * (t - self.first[t] + 1)).long().clamp_max(t - self.first[t])
-        goal = t + (u[1] * (self.last[t] - t + 1)).long().clamp_max(self.last[t] - t)
-        return {"first": self.obs[first], "obs": self.obs[t], "next_obs": self.next_obs[t],
-                "goal": self.next_obs[goal], "delta": self.delta[t]}
 
 
 def fit_pca(model: Representation, dataset: OfflineDataset, n: int, seed: int) -> None:

@@ -2,14 +2,18 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import pytest
 import torch
 from scipy import stats
+from tensordict import TensorDict
 
 from momo_rl.data.dataset import load_dataset, write_dataset
 from momo_rl.data.sampler import (
     DiscountedFutureSampler,
     PairSampler,
+    VIPSampler,
     make_pair_buffer,
     sample_pairs,
     sampler_throughput,
@@ -161,3 +165,37 @@ def test_sampling_on_cuda(dataset):
     assert pairs.device.type == "cuda" and pairs["anchor"].device.type == "cuda"
     fast = PairSampler(dataset, 128, device="cuda", seed=3)
     assert (fast.sample() == pairs).all()
+
+
+def _indexed_dataset(lengths: torch.Tensor) -> SimpleNamespace:
+    """Observations that name their own row and trajectory, so a draw can be traced back in time."""
+    n = int(lengths.sum())
+    row = torch.arange(n, dtype=torch.float32)
+    episode = torch.repeat_interleave(torch.arange(lengths.numel()), lengths).float()
+    traj_delta = torch.linspace(0, 1, lengths.numel())
+    td = TensorDict({"observation": torch.stack([row, episode], -1),
+                     ("next", "observation"): torch.stack([row + 1, episode], -1),
+                     "delta": traj_delta[episode.long()].unsqueeze(-1)}, batch_size=[n])
+    starts = torch.cumsum(lengths, 0) - lengths
+    traj = TensorDict({"start": starts, "length": lengths}, batch_size=[len(lengths)])
+    return SimpleNamespace(td=td, traj=traj, traj_delta=traj_delta)
+
+
+def test_vip_tuples_stay_in_one_trajectory_and_in_time_order():
+    ds = _indexed_dataset(LENGTHS)
+    batch = VIPSampler(ds, 4096, "cpu", seed=5).sample()
+    first, obs, nxt, goal = (batch[k][:, 0] for k in ("first", "obs", "next_obs", "goal"))
+    episode = batch["obs"][:, 1]
+    for k in ("first", "next_obs", "goal"):
+        assert torch.equal(batch[k][:, 1], episode), k  # one trajectory per tuple
+    assert (first <= obs).all() and (obs < nxt).all() and (nxt <= goal).all()
+    t, e = obs.long(), episode.long()
+    assert (first >= STARTS[e]).all() and (goal <= (STARTS + LENGTHS)[e]).all()
+    assert torch.equal(batch["delta"][:, 0], ds.traj_delta[e])
+    # both ends of each range are reached: o_0 = the trajectory's first step, g = its final next observation
+    assert (first == STARTS[e]).any() and (first == obs).any() and (goal == (STARTS + LENGTHS)[e]).any()
+    assert (goal == nxt).any() and (t >= 0).all()
+    again = VIPSampler(ds, 4096, "cpu", seed=5).sample()
+    assert all(torch.equal(batch[k], again[k]) for k in batch)  # same seed, same draws (exact resume)
+    other = VIPSampler(ds, 4096, "cpu", seed=6).sample()
+    assert not torch.equal(batch["obs"], other["obs"])

@@ -35,8 +35,8 @@ from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 
 from momo_rl.data.dataset import OfflineDataset
 
-__all__ = ["DiscountedFutureSampler", "PairSampler", "make_pair_buffer", "sample_pairs", "sampler_throughput",
-           "truncated_geometric_pmf"]
+__all__ = ["DiscountedFutureSampler", "PairSampler", "VIPSampler", "make_pair_buffer", "sample_pairs",
+           "sampler_throughput", "truncated_geometric_pmf"]
 
 
 def truncated_geometric_pmf(gamma: float, n_options: int) -> Tensor:
@@ -270,6 +270,38 @@ class PairSampler:
              "offset": index[:, 1] - index[:, 0]},
             batch_size=[batch], device=self.device,
         )
+
+    __call__ = sample
+
+
+class VIPSampler:
+    """VIP tuples (o_0, o, o', g) from one trajectory each (VIP-SA's training data).
+
+    o is uniform over the dataset's steps t, o_0 the observation of a step uniform in the trajectory's
+    0..t, o' the next observation of t and g the next observation of a step uniform in t..end, so that
+    o_0 ≤ o < o' ≤ g in time within one trajectory. ``sample()`` gives a dict of plain tensors: first, obs,
+    next_obs, goal ([B, obs_dim]) and delta ([B, 1], the trajectory's Δ). Same seed, same draws.
+    """
+
+    def __init__(self, dataset: OfflineDataset, batch_size: int, device: str | torch.device, seed: int):
+        self.device, self.batch_size = torch.device(device), batch_size
+        td = dataset.td
+        self.obs = td["observation"].as_subclass(Tensor).to(self.device)
+        self.next_obs = td["next", "observation"].as_subclass(Tensor).to(self.device)
+        self.delta = td["delta"].as_subclass(Tensor).to(self.device)
+        start, length = dataset.traj["start"].long(), dataset.traj["length"].long()
+        self.first = torch.repeat_interleave(start, length).to(self.device)
+        self.last = torch.repeat_interleave(start + length - 1, length).to(self.device)
+        self.generator = torch.Generator(device=self.device).manual_seed(seed)
+
+    def sample(self) -> dict[str, Tensor]:
+        g, B = self.generator, self.batch_size
+        t = torch.randint(self.obs.shape[0], (B,), generator=g, device=self.device)
+        u = torch.rand(2, B, generator=g, device=self.device)
+        first = self.first[t] + (u[0] * (t - self.first[t] + 1)).long().clamp_max(t - self.first[t])
+        goal = t + (u[1] * (self.last[t] - t + 1)).long().clamp_max(self.last[t] - t)
+        return {"first": self.obs[first], "obs": self.obs[t], "next_obs": self.next_obs[t],
+                "goal": self.next_obs[goal], "delta": self.delta[t]}
 
     __call__ = sample
 
