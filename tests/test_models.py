@@ -206,3 +206,30 @@ def test_residual_mlp_equals_the_plain_two_layer_blocks(film_inner):
         h = silu(outer(inner(silu(h))) + h)
     plain = enc.output(h)
     torch.testing.assert_close(enc(x), plain)
+
+
+@pytest.mark.parametrize("film_inner", [False, True])
+def test_momo_shared_delta_equals_the_expanded_per_row_path(film_inner):
+    """One Δ for all rows (0-d, [1], [1, 1]) embeds Δ once and broadcasts λ, β: the same ψ as Δ per row."""
+    torch.manual_seed(0)
+    m = make_representation(ModelConfig(kind="momo", film_inner=film_inner, **SMALL))
+    _perturb_film(m)
+    obs = torch.randn(33, 4)
+    calls = []
+    m.embedding.register_forward_hook(lambda mod, args, out: calls.append(tuple(args[0].shape)))
+    for delta in (torch.tensor(0.37), torch.tensor([0.37]), torch.tensor([[0.37]]), 0.37):
+        calls.clear()
+        shared = m.encode(obs, delta)
+        assert calls and math.prod(calls[0][:-1]) == 1  # the embedding ran on one Δ, not on 33 copies
+        expanded = m.encode(obs, torch.full((33, 1), 0.37))
+        torch.testing.assert_close(shared, expanded, rtol=1e-5, atol=1e-6)
+    per_row = torch.rand(33, 1)
+    rows = torch.stack([m.encode(obs[i], per_row[i]) for i in range(33)])
+    torch.testing.assert_close(m.encode(obs, per_row), rows, rtol=1e-5, atol=1e-6)
+    # broadcasting keeps check_delta's rules: [B, 1, 1] Δ against [B, K, d] obs; a mismatch is named
+    grid = torch.randn(5, 3, 4)
+    d5 = torch.rand(5, 1, 1)
+    torch.testing.assert_close(m.encode(grid, d5), m.encode(grid, d5.expand(5, 3, 1)), rtol=1e-5, atol=1e-6)
+    assert m.encode(obs[0], torch.tensor(0.5)).shape == (m.latent_dim,)
+    with pytest.raises(ValueError, match="does not broadcast"):
+        m.encode(obs, torch.rand(7, 1))

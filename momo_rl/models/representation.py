@@ -20,6 +20,14 @@ from momo_rl.models.encoders import ResidualMLP
 def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
                 device: torch.device | str | None = None) -> Tensor:
     """Validate Δ ∈ [0, 1] and return it as [*batch_shape, 1] (a scalar or [...] or [..., 1] input)."""
+    d = compact_delta(delta, batch_shape, device)
+    return d if batch_shape is None else d.expand(*batch_shape, 1)
+
+
+def compact_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
+                  device: torch.device | str | None = None) -> Tensor:
+    """:func:`check_delta` without the final expand: Δ as [..., 1] at its own shape, which broadcasts to
+    [*batch_shape, 1] (checked). A 0-d Δ comes back as [1], so Δ-only work runs once, not once per row."""
     d = torch.as_tensor(delta, device=device)
     if not torch.is_floating_point(d):
         d = d.float()
@@ -32,11 +40,15 @@ def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...]
     batch_shape = tuple(batch_shape)
     if not (d.dim() == len(batch_shape) + 1 and d.shape[-1] == 1):
         d = d.unsqueeze(-1)
+    target = (*batch_shape, 1)
     try:
-        return d.expand(*batch_shape, 1)
+        fits = tuple(torch.broadcast_shapes(d.shape, target)) == target
     except RuntimeError:
+        fits = False
+    if not fits:
         raise ValueError(f"Δ of shape {tuple(torch.as_tensor(delta).shape)} does not broadcast to the "
-                         f"observations' batch shape {batch_shape}") from None
+                         f"observations' batch shape {batch_shape}")
+    return d
 
 
 def squared_distance_logits(phi: Tensor, psi: Tensor) -> Tensor:
@@ -162,7 +174,13 @@ class MoMoRepresentation(Representation):
                                          cfg.lowrank_layers, device=device)
 
     def encode(self, obs: Tensor, delta: Tensor | float | None = None) -> Tensor:
-        d = self._delta_for(self._check_obs(obs), delta)
+        """ψ_Δ(obs). Δ is embedded at its own shape, not the observations': one shared Δ (0-d or [1], the
+        planner's support embedding) runs the Fourier embedding and the FiLM generator once, and its
+        (λ, β) broadcast over all N rows in the encoder; a per-row Δ [N, 1] is embedded row by row."""
+        self._check_obs(obs)
+        if delta is None:
+            raise ValueError(f"{self.kind} is preference-conditioned: encode/transition need a Δ")
+        d = compact_delta(delta, obs.shape[:-1], obs.device).to(obs.dtype)
         scales, shifts = self.film(self.embedding(d))
         return self.encoder(obs, scales, shifts)
 
