@@ -233,3 +233,28 @@ def test_momo_shared_delta_equals_the_expanded_per_row_path(film_inner):
     assert m.encode(obs[0], torch.tensor(0.5)).shape == (m.latent_dim,)
     with pytest.raises(ValueError, match="does not broadcast"):
         m.encode(obs, torch.rand(7, 1))
+
+
+@pytest.mark.parametrize("kind, film_inner",
+                         [("momo", False), ("momo", True), ("ivi", False), ("vip_sa", False)])
+def test_in_place_inference_trunk_is_bitwise_the_autograd_one(kind, film_inner):
+    """Without autograd the trunk overwrites its own temporaries: same ψ and logits, inputs untouched."""
+    torch.manual_seed(1)
+    m = make_representation(ModelConfig(kind=kind, film_inner=film_inner, **SMALL))
+    if kind == "momo":
+        _perturb_film(m)
+    obs, future, delta = torch.randn(24, 4), torch.randn(24, 4), torch.rand(24, 1)
+    kept = obs.clone()
+    for d in (delta, torch.tensor(0.3)):
+        with_grad = m.encode(obs, d)
+        assert with_grad.requires_grad
+        with torch.no_grad():
+            assert torch.equal(m.encode(obs, d), with_grad.detach())
+        with torch.inference_mode():
+            assert torch.equal(m.encode(obs.view(4, 6, 4), d if d.dim() == 0 else d.view(4, 6, 1)),
+                               with_grad.detach().view(4, 6, -1))
+    assert torch.equal(obs, kept)
+    if kind != "vip_sa":
+        logits = m.contrastive_logits(obs, future, delta, group=8)[0]
+        with torch.no_grad():
+            assert torch.equal(m.contrastive_logits(obs, future, delta, group=8)[0], logits.detach())
