@@ -5,7 +5,9 @@
 
 Reads top to bottom: config → data → model → loop (sample pairs, loss, norm dual, Adam) → checkpoints.
 The run directory holds ``config.json`` (the resolved config), ``metrics.csv`` and ``checkpoints/``;
-``momo_rl.load_representation(run_dir)`` gives the trained model back.
+``momo_rl.load_representation(run_dir)`` gives the trained model back. A checkpoint records the training
+data's content hash, Δ scaler and environment (env id, map, observation size: ``dataset_env``), so that
+``evaluate`` accepts it on any dataset of that map.
 
 Choices where the paper is silent (each one a config key): positive offsets include k = 0 (IvI reference,
 ``include_zero``); InfoNCE keeps the positive in the denominators (paper's implementation note,
@@ -34,11 +36,13 @@ import torch
 from tqdm import tqdm
 
 from momo_rl.checkpoint import (
+    DATASET_ENV,
     REPRESENTATION_KIND,
     CheckpointError,
     capture_rng_state,
     check_compatible,
     checkpoint_path,
+    dataset_env,
     latest_checkpoint,
     load_checkpoint,
     prune_checkpoints,
@@ -230,13 +234,15 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
         sampler = PairSampler(dataset, cfg.batch_size, cfg.gamma, cfg.max_horizon, cfg.include_zero, device,
                               seed=cfg.seed)
     generators = {"sampler": sampler.generator}
+    # the environment the data comes from: evaluate accepts this checkpoint on any dataset of it
+    env_identity = dataset_env(dataset.meta, obs_dim)
 
     def save(step: int) -> Path:
         path = save_checkpoint(
             checkpoint_path(run_dir, step), kind=REPRESENTATION_KIND, step=step, config=config_dict,
             state={"model": model, "dual": dual, **({"optimizer": optimizer} if optimizer else {})},
             rng=capture_rng_state(generators), dataset_hash=dataset.content_hash,
-            scaler=dataset.scaler.state_dict(), extra={"obs_dim": obs_dim},
+            scaler=dataset.scaler.state_dict(), extra={"obs_dim": obs_dim, DATASET_ENV: env_identity},
         )
         prune_checkpoints(run_dir, cfg.keep_checkpoints)
         return path

@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import hashlib
 import io
+import json
 import random
 import re
+import warnings
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -198,17 +200,139 @@ def check_compatible(ckpt: Checkpoint, *, config: Mapping[str, Any] | None = Non
             raise CheckpointError(f"{where} has an incompatible config ({shown})")
 
 
+# -- which environment a checkpoint belongs to ------------------------------------------------------------
+
+DATASET_ENV = "dataset_env"  # extra key: the training dataset's environment identity
+_ENV_KEYS = ("map", "map_name", "env", "env_id", "env_name")
+
+
+def map_name(name: str) -> str:
+    """A map as its name: ``configs/maps/contour.yaml`` and ``contour`` are the same map."""
+    return Path(name).stem if name.endswith((".yaml", ".yml")) else name
+
+
+def dataset_env(meta: Mapping[str, Any], obs_dim: int | None = None) -> dict[str, Any]:
+    """The environment identity of a dataset, from its meta.json: env id, map name, observation size.
+
+    Stored in a representation checkpoint's ``extra[DATASET_ENV]``, it lets the checkpoint be used on any
+    dataset of the same environment (another collection seed, the shipped data), not only its own."""
+    dim = meta.get("obs_dim", obs_dim)
+    env, name = meta.get("env"), meta.get("map")
+    return {"env": env if isinstance(env, str) else None,
+            "map": map_name(name) if isinstance(name, str) else None,
+            "obs_dim": None if dim is None else int(dim)}
+
+
+def _find_env_names(tree: Any, prefix: str = "") -> dict[str, str]:
+    """Every string value under a key named map/env/... in a nested config, by dotted key."""
+    found: dict[str, str] = {}
+    if isinstance(tree, Mapping):
+        for k, v in tree.items():
+            key = f"{prefix}{k}"
+            if isinstance(v, Mapping):
+                found.update(_find_env_names(v, f"{key}."))
+            elif str(k) in _ENV_KEYS and isinstance(v, str) and v:
+                found[key] = v
+    return found
+
+
+def _training_dataset_env(config: Mapping[str, Any]) -> dict[str, str]:
+    """map/env from the meta.json of the dataset directory named by the checkpoint's ``dataset`` key."""
+    path = config.get("dataset") if isinstance(config, Mapping) else None
+    if not isinstance(path, str) or not path:
+        return {}
+    meta_file = Path(path) / "meta.json"
+    try:
+        meta = json.loads(meta_file.read_text())
+    except (OSError, ValueError):
+        return {}
+    return {f"{meta_file}:{k}": v for k, v in meta.items() if k in ("map", "env") and isinstance(v, str)}
+
+
+def check_dataset_env(ckpt: Checkpoint, dataset_meta: Mapping[str, Any], source: str | Path | None = None,
+                      obs_dim: int | None = None) -> dict[str, Any]:
+    """May ``ckpt`` (a representation) be used on the dataset described by ``dataset_meta``?
+
+    A checkpoint that records its training data's environment (``extra[DATASET_ENV]``) fits ANY dataset
+    of the same env id, map and observation size; another map or env raises :class:`CheckpointError`
+    naming both, and data other than the training data (content hash) is only a warning, returned in
+    ``"warnings"`` for the caller to show. An older checkpoint without the record passes on its own
+    training data (same hash), else by the map/env names in its config or extra, or in the meta.json of
+    the training dataset its config names when that still exists; with none of them it is refused.
+    Returns ``{"dataset_hash_match", "recorded_env", "warnings"}``.
+    """
+    where = source or ckpt.path or "checkpoint"
+    train_hash = (dataset_meta.get("content_hash") or {}).get("train")
+    same_data = ckpt.dataset_hash is not None and ckpt.dataset_hash == train_hash
+    recorded = ckpt.extra.get(DATASET_ENV) if isinstance(ckpt.extra, Mapping) else None
+    if isinstance(recorded, Mapping):
+        mine = {k: recorded.get(k) for k in ("env", "map", "obs_dim")}
+        theirs = dataset_env(dataset_meta, obs_dim)
+        info = {"dataset_hash_match": same_data, "recorded_env": mine, "warnings": []}
+
+        def shown(e: Mapping[str, Any]) -> str:
+            return f"map {e['map']!r} (env {e['env']!r}, observations of size {e['obs_dim']})"
+
+        both = [k for k in mine if mine[k] is not None and theirs[k] is not None]
+        differ = [k for k in both if mine[k] != theirs[k]]
+        if differ:
+            raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}, but the dataset is "
+                                  f"{shown(theirs)} (they differ in {', '.join(differ)})")
+        if not same_data and not {"env", "map"} & set(both):
+            raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}; the dataset records "
+                                  f"{shown(theirs)}: no map or env to compare")
+        if not same_data:
+            info["warnings"].append(
+                f"{where} was trained on other data of map {mine['map']!r} (training dataset hash "
+                f"{str(ckpt.dataset_hash)[:12]}…, this dataset's {str(train_hash)[:12]}…)")
+        return info
+
+    # legacy checkpoints: no environment record
+    names = {**_find_env_names(ckpt.config), **_find_env_names(ckpt.extra, "extra.")}
+    names.update(_training_dataset_env(ckpt.config))
+    info = {"dataset_hash_match": same_data, "recorded_env": names, "warnings": []}
+    if same_data:
+        return info
+    mismatches = []
+    compared = False
+    for name in ("map", "env"):
+        theirs = dataset_meta.get(name)
+        if not isinstance(theirs, str):
+            continue
+        for key, value in names.items():
+            if re.split(r"[.:]", key)[-1].startswith(name):
+                compared = True
+                if map_name(value) != map_name(theirs):
+                    mismatches.append(f"{key}={value!r} but the dataset's {name} is {theirs!r}")
+    if mismatches:
+        raise CheckpointError(f"checkpoint {where} does not match the dataset: " + "; ".join(mismatches))
+    if not compared:
+        raise CheckpointError(
+            f"checkpoint {where} was trained on dataset {ckpt.dataset_hash!r}, not this one "
+            f"({train_hash!r}), and records no map/env name to compare with the dataset's "
+            f"{ {k: dataset_meta.get(k) for k in ('map', 'env')} }"
+        )
+    info["warnings"].append(f"{where} was trained on other data of the same map/env (training dataset hash "
+                            f"{str(ckpt.dataset_hash)[:12]}…, this dataset's {str(train_hash)[:12]}…)")
+    return info
+
+
 # -- representations --------------------------------------------------------------------------------------
 
 REPRESENTATION_KIND = "representation"
 
 
-def load_representation(path: str | Path, device: str | torch.device = "cpu"):
+def load_representation(path: str | Path, device: str | torch.device = "cpu", dataset: Any = None):
     """A trained representation (``encode``, ``transition``) from a checkpoint file or run directory.
 
     Needs only the checkpoint: the model config stored in it rebuilds the architecture. The returned
-    module is in eval mode; its ``delta_scaler`` attribute holds the dataset's Δ scaler state (or None) and
-    ``dataset_hash`` the content hash of the data it was trained on.
+    module is in eval mode; its ``delta_scaler`` attribute holds the dataset's Δ scaler state (or None),
+    ``dataset_hash`` the content hash of the data it was trained on and ``dataset_env`` that data's
+    environment identity (:func:`dataset_env`; None for older checkpoints).
+
+    ``dataset`` (an ``OfflineDataset``, a dataset directory or its meta dict) checks that the checkpoint
+    belongs to that dataset's environment (:func:`check_dataset_env`): another map or env raises
+    :class:`CheckpointError`, other data of the same map only warns.
     """
     from momo_rl.config import from_dict
     from momo_rl.models.config import ModelConfig
@@ -219,6 +343,9 @@ def load_representation(path: str | Path, device: str | torch.device = "cpu"):
         raise CheckpointError(f"{ckpt.path} holds a {ckpt.kind!r} checkpoint, not a representation")
     if "model" not in ckpt.config or "model" not in ckpt.state:
         raise CheckpointError(f"{ckpt.path} has no model config or weights")
+    if dataset is not None:
+        for message in check_dataset_env(ckpt, _dataset_meta(dataset))["warnings"]:
+            warnings.warn(message, stacklevel=2)
     model = make_representation(from_dict(ModelConfig, ckpt.config["model"]), device=device)
     try:
         model.load_state_dict(ckpt.state["model"])
@@ -227,5 +354,18 @@ def load_representation(path: str | Path, device: str | torch.device = "cpu"):
     model.eval()
     model.delta_scaler = ckpt.scaler
     model.dataset_hash = ckpt.dataset_hash
+    model.dataset_env = ckpt.extra.get(DATASET_ENV)
     model.trained_steps = ckpt.step
     return model
+
+
+def _dataset_meta(dataset: Any) -> Mapping[str, Any]:
+    if isinstance(dataset, Mapping):
+        return dataset
+    if hasattr(dataset, "meta"):
+        return dataset.meta
+    meta_file = Path(dataset) / "meta.json"
+    try:
+        return json.loads(meta_file.read_text())
+    except (OSError, ValueError) as e:
+        raise CheckpointError(f"cannot read the dataset metadata {meta_file}: {e}") from None

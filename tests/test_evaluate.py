@@ -5,13 +5,14 @@ from __future__ import annotations
 import json
 import math
 import re
+import warnings
 from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from momo_rl.checkpoint import save_checkpoint
+from momo_rl.checkpoint import DATASET_ENV, CheckpointError, dataset_env, load_representation, save_checkpoint
 from momo_rl.config import to_dict
 from momo_rl.data.dataset import load_dataset, write_dataset
 from momo_rl.evaluation.cli import EvaluationError, main, parse_deltas
@@ -72,6 +73,24 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
         config={"model": to_dict(other.cfg), "dataset": str(elsewhere)},
         state={"model": other},
         dataset_hash="another-dataset",
+    )
+    # checkpoints as train_repr writes them: the training data's environment recorded
+    env = dataset_env(train.meta, 4)
+    paths["momo_env"] = save_checkpoint(
+        root / "momo_env.pt", kind="representation", step=0, config={"model": to_dict(other.cfg)},
+        state={"model": other}, dataset_hash=train.content_hash, scaler=train.scaler.state_dict(),
+        extra={"obs_dim": 4, DATASET_ENV: env},
+    )
+    paths["contour_env"] = save_checkpoint(
+        root / "contour_env.pt", kind="representation", step=0, config={"model": to_dict(other.cfg)},
+        state={"model": other}, dataset_hash="a-contour-dataset",
+        extra={DATASET_ENV: {"env": "momo_rl/PointContour-v0", "map": "contour", "obs_dim": 4}},
+    )
+    # a second dataset of the same map: another collection seed, another split seed
+    td2, risk2, _ = collect(MAP, CollectConfig(n_trajectories=40, n_agents=40), seed=1)
+    paths["same_map"] = write_dataset(
+        root / "same_map", td2, risk2, held_fraction=0.25, seed=1,
+        metadata={"map": MAP, "env": "momo_rl/PointFourObstacles-v0"},
     )
     paths["anonymous"] = save_checkpoint(
         root / "anon.pt",
@@ -204,6 +223,7 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
         ("", "at least one checkpoint"),
         ("--checkpoint {momo} --map contour", "not the dataset's map"),
         ("--checkpoint {momo} --device tpu9", "--device 'tpu9'"),
+        ("--checkpoint {contour_env}", "trained on map 'contour' .*but the dataset is map 'four_obstacles'"),
     ],
 )
 def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
@@ -251,3 +271,36 @@ def test_cuda_device_without_cuda_is_a_clear_error(workspace, capsys) -> None:
         workspace, "--checkpoint {momo} --dataset {data} --device cuda", "--out", str(workspace["root"] / "c")
     )
     assert rc == 2 and "CUDA is not available" in capsys.readouterr().err
+
+
+def test_a_checkpoint_works_on_another_dataset_of_its_map(workspace, capsys) -> None:
+    """Recorded env/map: any dataset of that map is accepted (its held-out split is the support); other
+    data than the training data is a warning, not an error."""
+    out = workspace["root"] / "same_map_eval"
+    options = "--checkpoints momo={momo_env} --dataset {same_map} --delta 0,1 --queries 3 --waypoints 4"
+    rc = cli(workspace, f"{options} --bootstrap 10 --plot-queries 0", "--out", str(out))
+    err = capsys.readouterr().err
+    assert rc == 0, err
+    assert "warning" in err and "other data of map 'four_obstacles'" in err
+    metrics = strict_json(out / "metrics.json")
+    loaded = metrics["methods"]["momo"]["loaded"][0]
+    assert loaded["dataset_hash_match"] is False and loaded["recorded_env"]["map"] == MAP
+    held = load_dataset(workspace["same_map"], "held")
+    assert metrics["protocol"]["support"]["held_out_states"] == len(held)
+    assert metrics["protocol"]["dataset_hash"]["held"] == held.content_hash
+    # on its own training data: no warning
+    rc = cli(workspace, f"{options.replace('same_map', 'data')} --bootstrap 10 --plot-queries 0",
+             "--out", str(workspace["root"] / "own_data_eval"))
+    assert rc == 0 and "warning" not in capsys.readouterr().err
+
+
+def test_load_representation_checks_the_dataset_environment(workspace) -> None:
+    with pytest.warns(UserWarning, match="other data of map 'four_obstacles'"):
+        rep = load_representation(workspace["momo_env"], dataset=workspace["same_map"])
+    assert rep.dataset_env["map"] == MAP
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # its own training data: no warning
+        load_representation(workspace["momo_env"], dataset=load_dataset(workspace["data"], "held"))
+    with pytest.raises(CheckpointError, match="map 'contour'.*map 'four_obstacles'"):
+        load_representation(workspace["contour_env"], dataset=workspace["same_map"])
+    assert load_representation(workspace["momo"]).dataset_env is None  # older checkpoint: no record

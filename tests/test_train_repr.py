@@ -41,7 +41,8 @@ def datasets(tmp_path_factory):
     paths = []
     for seed in (0, 1):
         td, risk = random_walk_transitions(40, min_length=10, max_length=40, seed=seed)
-        paths.append(write_dataset(root / f"walk{seed}", td, risk, seed=seed))
+        paths.append(write_dataset(root / f"walk{seed}", td, risk, seed=seed,
+                                   metadata={"map": "walk", "env": "synthetic/RandomWalk-v0"}))
     return paths
 
 
@@ -96,6 +97,12 @@ def test_checkpoint_round_trip_gives_identical_encodings(datasets, tmp_path):
         obs, delta = torch.randn(9, 4), torch.rand(9)
         assert torch.equal(model.encode(obs, delta), again.encode(obs, delta))
         assert model.kind == kind and model.delta_scaler is not None and model.dataset_hash
+        assert model.dataset_env == {"env": "synthetic/RandomWalk-v0", "map": "walk", "obs_dim": 4}
+    # the recorded environment: another dataset of the same map is accepted (a warning), another map not
+    with pytest.warns(UserWarning, match="other data of map 'walk'"):
+        load_representation(run, dataset=datasets[1])
+    with pytest.raises(CheckpointError, match="map 'walk'.*map 'maze'"):
+        load_representation(run, dataset={"map": "maze", "env": "synthetic/RandomWalk-v0", "obs_dim": 4})
     # a model saved by hand comes back bit-identical
     torch.manual_seed(0)
     m = make_representation(ModelConfig(kind="momo", width=16, n_blocks=2))

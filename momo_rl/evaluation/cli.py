@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import platform
 import re
@@ -38,6 +37,8 @@ from typing import Any
 import numpy as np
 import torch
 
+from momo_rl.checkpoint import CheckpointError, check_dataset_env
+from momo_rl.checkpoint import map_name as _normalise_map
 from momo_rl.io import ExistsError, atomic_directory, atomic_write_json
 
 DEFAULT_RANGE_POINTS = 11
@@ -187,86 +188,30 @@ def _closed_loop_module() -> Any | None:
 
 # -- loading and checking --------------------------------------------------------------------------------
 
-_ENV_KEYS = ("map", "map_name", "env", "env_id", "env_name")
-
-
-def _find_env_names(tree: Any, prefix: str = "") -> dict[str, str]:
-    """Every string value under a key named map/env/... in a nested config, by dotted key."""
-    found: dict[str, str] = {}
-    if isinstance(tree, dict):
-        for k, v in tree.items():
-            key = f"{prefix}{k}"
-            if isinstance(v, dict):
-                found.update(_find_env_names(v, f"{key}."))
-            elif str(k) in _ENV_KEYS and isinstance(v, str) and v:
-                found[key] = v
-    return found
-
-
-def _training_dataset_env(config: dict[str, Any]) -> dict[str, str]:
-    """map/env from the meta.json of the dataset directory named by the checkpoint's ``dataset`` key."""
-    path = config.get("dataset") if isinstance(config, dict) else None
-    if not isinstance(path, str) or not path:
-        return {}
-    meta_file = Path(path) / "meta.json"
+def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], source: str,
+                                     obs_dim: int | None = None) -> dict[str, Any]:
+    """``momo_rl.checkpoint.check_dataset_env`` as an ``EvaluationError``: a checkpoint fits any dataset of
+    its training environment (same env id, map, observation size), other data of it only warns; older
+    checkpoints without that record keep the fallback by recorded names (see there)."""
     try:
-        meta = json.loads(meta_file.read_text())
-    except (OSError, ValueError):
-        return {}
-    return {f"{meta_file}:{k}": v for k, v in meta.items() if k in ("map", "env") and isinstance(v, str)}
-
-
-def _normalise_map(name: str) -> str:
-    return Path(name).stem if name.endswith((".yaml", ".yml")) else name
-
-
-def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], source: str) -> dict[str, Any]:
-    """Raise ``EvaluationError`` when a checkpoint was trained on another environment than the dataset's.
-
-    Same training data (content hash) passes. Otherwise the map / env names recorded in the checkpoint
-    (its config or extra, or the meta.json of the training dataset its config names, when that still
-    exists) must equal the dataset's; when none is recorded it is an error too, since nothing shows the
-    two belong together.
-    """
-    train_hash = (dataset_meta.get("content_hash") or {}).get("train")
-    same_data = ckpt.dataset_hash is not None and ckpt.dataset_hash == train_hash
-    recorded = {**_find_env_names(ckpt.config), **_find_env_names(ckpt.extra, "extra.")}
-    recorded.update(_training_dataset_env(ckpt.config))
-    info = {"dataset_hash_match": same_data, "recorded_env": recorded}
-    if same_data:
-        return info
-    mismatches = []
-    compared = False
-    for field in ("map", "env"):
-        theirs = dataset_meta.get(field)
-        if not isinstance(theirs, str):
-            continue
-        names = {k: v for k, v in recorded.items() if re.split(r"[.:]", k)[-1].startswith(field)}
-        for key, value in names.items():
-            compared = True
-            if _normalise_map(value) != _normalise_map(theirs):
-                mismatches.append(f"{key}={value!r} but the dataset's {field} is {theirs!r}")
-    if mismatches:
-        raise EvaluationError(f"checkpoint {source} does not match the dataset: " + "; ".join(mismatches))
-    if not compared:
-        raise EvaluationError(
-            f"checkpoint {source} was trained on dataset {ckpt.dataset_hash!r}, not this one "
-            f"({train_hash!r}), and records no map/env name to compare with the dataset's "
-            f"{ {k: dataset_meta.get(k) for k in ('map', 'env')} }"
-        )
-    return info
+        return check_dataset_env(ckpt, dataset_meta, source, obs_dim)
+    except CheckpointError as e:
+        raise EvaluationError(str(e)) from None
 
 
 def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, Any]]:
-    from momo_rl.checkpoint import CheckpointError, load_checkpoint, load_representation
+    from momo_rl.checkpoint import load_checkpoint, load_representation
 
     try:
         ckpt = load_checkpoint(path, map_location=device)
         rep = load_representation(ckpt.path, device=device)
     except CheckpointError as e:
         raise EvaluationError(str(e)) from None
-    info = check_checkpoint_matches_dataset(ckpt, dataset.meta, path)
     obs_dim = dataset.meta.get("obs_dim", dataset.td["observation"].shape[-1])
+    info = check_checkpoint_matches_dataset(ckpt, dataset.meta, path, int(obs_dim))
+    for message in info["warnings"]:
+        print(f"evaluate: warning: {message}; its support and queries are this dataset's held-out split",
+              file=sys.stderr)
     if int(rep.obs_dim) != int(obs_dim):
         raise EvaluationError(
             f"checkpoint {path} expects observations of size {rep.obs_dim}, the dataset has {obs_dim}"
