@@ -16,11 +16,10 @@ Steps, each by the project's own entry point (the same code as the command lines
    ``runs/demo/eval``: ``metrics.json``, ``plans.npz``, the PNG plots; then ``runs/demo/summary.json``.
 
 Pretrained checkpoints live in ``checkpoints/point/four_obstacles/``: ``momo.pt`` (a train_repr
-checkpoint), ``tracker.pt`` (a train_tracker ``tracker.pt``) and, optionally, ``dataset.yaml``: the
-``datasets/generate.py`` config of the data ``momo.pt`` was trained on (default: the demo's own dataset
-recipe). Generation is deterministic, so the demo regenerates that dataset and uses ``momo.pt`` only when
-the content hash matches the one stored in the checkpoint; otherwise, or when a file is missing, it says
-so and trains a small one. Nothing is written outside the output folder. Running the demo again on a
+checkpoint made by the committed CPU recipe on the full dataset) and ``tracker.pt`` (a train_tracker
+``tracker.pt``). ``momo.pt`` is used when it is a MoMo checkpoint of this map (the demo's small dataset is
+its decoding support and query set); otherwise, or when a file is missing, the demo says so and trains a
+small one. Nothing is written outside the output folder. Running the demo again on a
 finished output folder (same recipe and flags) only prints its summary; any other existing folder is
 refused unless ``--overwrite``, and only a folder this demo made (it holds ``demo.json``) is replaced.
 
@@ -30,8 +29,7 @@ To ship checkpoints made by the committed recipes (full dataset, CPU MoMo recipe
     python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=momo
     python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles out=runs/tracker/fo
     mkdir -p checkpoints/point/four_obstacles && cd checkpoints/point/four_obstacles
-    cp ../../../configs/datasets/four_obstacles.yaml dataset.yaml
-    cp ../../../runs/repr/four_obstacles-momo-s0/checkpoints/step_000020000.pt momo.pt
+    cp ../../../runs/repr/four_obstacles-momo-s0/checkpoints/step_000010000.pt momo.pt
     cp ../../../runs/tracker/fo/tracker.pt tracker.pt
 """
 
@@ -173,8 +171,12 @@ def train_tracker(out: Path, overrides: Sequence[str]) -> Path:
 
 
 def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | None, str]:
-    """``(checkpoint, why)``: the shipped MoMo checkpoint when it was trained on exactly ``dataset``."""
-    from momo_rl.checkpoint import CheckpointError, load_checkpoint
+    """``(checkpoint, why)``: the shipped MoMo checkpoint when it was trained on this demo's map.
+
+    It was trained on the full dataset; the demo's small dataset of the same map serves as the decoding
+    support and the query set (``momo_rl.checkpoint.check_dataset_env`` decides what "same map" means).
+    """
+    from momo_rl.checkpoint import CheckpointError, check_dataset_env, load_checkpoint
     from momo_rl.data.dataset import load_dataset
 
     path = pretrained / "momo.pt"
@@ -182,16 +184,13 @@ def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | N
         return None, f"no pretrained representation at {path}"
     try:
         ckpt = load_checkpoint(path)
+        kind = (ckpt.config.get("model") or {}).get("kind")
+        if kind != "momo":
+            return None, f"{path} holds a {kind!r} representation, not 'momo'"
+        check_dataset_env(ckpt, load_dataset(dataset, "held", verify=False).meta, source=path)
     except CheckpointError as e:
         return None, f"the pretrained representation cannot be used: {e}"
-    kind = (ckpt.config.get("model") or {}).get("kind")
-    if kind != "momo":
-        return None, f"{path} holds a {kind!r} representation, not 'momo'"
-    train_hash = load_dataset(dataset, "train", verify=False).content_hash
-    if ckpt.dataset_hash != train_hash:
-        return None, (f"{path} was trained on dataset {ckpt.dataset_hash}, not on the regenerated "
-                      f"{train_hash}")
-    return path, f"using the pretrained representation {path}"
+    return path, f"using the pretrained representation {path} (step {ckpt.step})"
 
 
 def pretrained_tracker(pretrained: Path) -> tuple[Path | None, str]:
@@ -308,16 +307,10 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     def lap(name: str, since: float) -> None:
         timings[name] = round(time.perf_counter() - since, 1)
 
-    # -- 1. dataset (the one the pretrained representation was trained on, when it says which)
-    dataset_config = pretrained / "dataset.yaml"
-    use_pretrained = not retrain and (pretrained / "momo.pt").exists()
+    # -- 1. dataset (the support and queries; a shipped representation was trained on the full one)
     t = time.perf_counter()
-    if use_pretrained and dataset_config.exists():
-        note(f"dataset: {dataset_config} → {out / 'data'}")
-        dataset = make_dataset(out / "data", dataset_config, (), progress)
-    else:
-        note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(recipe.dataset)} → {out / 'data'}")
-        dataset = make_dataset(out / "data", DATASET_CONFIG, recipe.dataset, progress)
+    note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(recipe.dataset)} → {out / 'data'}")
+    dataset = make_dataset(out / "data", DATASET_CONFIG, recipe.dataset, progress)
     lap("dataset_s", t)
 
     # -- 2. representation

@@ -38,7 +38,7 @@ def test_demo_end_to_end(tmp_path, capsys) -> None:
     demo = {"root": tmp_path, "out": out, "summary": summary}
     check_outputs(demo)
     check_idempotent_and_no_clobbering(demo, tmp_path, capsys)
-    check_pretrained_checkpoints_only_on_their_own_data(demo, tmp_path / "shipped")
+    check_pretrained_checkpoints_only_on_their_own_map(demo, tmp_path / "shipped")
 
 
 def check_outputs(demo: dict) -> None:
@@ -81,7 +81,7 @@ def check_idempotent_and_no_clobbering(demo: dict, tmp_path: Path, capsys) -> No
     assert not (foreign / MARKER).exists()
 
 
-def check_pretrained_checkpoints_only_on_their_own_data(demo: dict, tmp_path: Path) -> None:
+def check_pretrained_checkpoints_only_on_their_own_map(demo: dict, tmp_path: Path) -> None:
     shipped = tmp_path / "checkpoints"
     shipped.mkdir(parents=True)
     latest = sorted((demo["out"] / "repr" / "momo" / "checkpoints").glob("step_*.pt"))[-1]
@@ -89,7 +89,7 @@ def check_pretrained_checkpoints_only_on_their_own_data(demo: dict, tmp_path: Pa
     if closed_loop_available():
         shutil.copy(demo["out"] / "tracker" / "tracker.pt", shipped / "tracker.pt")
     summary = run_demo(tmp_path / "again", "tiny", pretrained=shipped, progress=False, threads=1)
-    assert summary["representation"] == str(shipped / "momo.pt")  # same recipe → same data hash
+    assert summary["representation"] == str(shipped / "momo.pt")  # same map → usable
     assert not (tmp_path / "again" / "repr").exists() and not (tmp_path / "again" / "tracker").exists()
     if closed_loop_available():
         assert summary["tracker"] == str(shipped / "tracker.pt")
@@ -97,8 +97,8 @@ def check_pretrained_checkpoints_only_on_their_own_data(demo: dict, tmp_path: Pa
 
     td, risk = random_walk_transitions(30, seed=1)
     other = write_dataset(tmp_path / "other", td, risk, held_fraction=0.2)
-    path, why = pretrained_representation(other, shipped)
-    assert path is None and "not on the regenerated" in why
+    path, why = pretrained_representation(other, shipped)  # data of no known map
+    assert path is None and "cannot be used" in why
 
     elsewhere = tmp_path / "elsewhere"
     save_checkpoint(elsewhere / "tracker.pt", kind="tracker", step=1, config={"env": {"map": "contour"}},
