@@ -245,10 +245,9 @@ class LatentPlanner(nn.Module):
                 rows = (pref == value).nonzero().squeeze(1) if self.representation.conditioned else None
                 q0 = s0 if rows is None else s0[rows]
                 qg = sg if rows is None else sg[rows]
-                dq = pref if rows is None else pref[rows]
-                ends = self.representation.encode(
-                    torch.cat([q0, qg]), None if not self.representation.conditioned else torch.cat([dq, dq])
-                )
+                # A 0-d Δ means "one Δ for every row": the condition networks then run once, not per row.
+                shared = pref.new_tensor(value) if self.representation.conditioned else None
+                ends = self.representation.encode(torch.cat([q0, qg]), shared)
                 z0, zg = ends.split(q0.shape[0])
                 P, Q = self.plan_operator(value)
                 z = apply_operator(P, Q, z0, zg)
