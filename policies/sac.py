@@ -56,7 +56,7 @@ class SACConfig:
     depth: int = 2
     gamma: float = 0.98
     tau: float = 0.005  # target network soft-update rate
-    lr: float = 3e-4
+    lr: float = 1e-3
     batch_size: int = 256
     alpha_init: float = 0.1
     buffer_size: int = 300_000
@@ -69,7 +69,7 @@ class TrackerConfig:
 
     env: GoalEnvConfig = field(default_factory=GoalEnvConfig)
     sac: SACConfig = field(default_factory=SACConfig)
-    steps: int = 40_000  # environment frames in total (all agents)
+    steps: int = 50_000  # environment frames in total (all agents)
     num_envs: int = 16  # agents stepped together
     frames_per_batch: int = 400  # frames per collector batch (num_envs × rollout length)
     utd: float = 1.0  # gradient updates per collected frame

@@ -1,6 +1,7 @@
 # CPU recipe for the Point tracker (goal-conditioned SAC + HER, train_tracker.py), measured on
-# four_obstacles with seed 0: deterministic success on 256 fixed random goals 1-5 grid moves away
-# 0.80 @ 20k frames, 0.95 @ 30k, 0.97 @ 40k (2 shared CPU cores, threads=1).
+# four_obstacles with seed 0: deterministic success on the run's 256 fixed random goals 1-5 grid moves
+# away 0.93 @ 20k frames, 0.96 @ 30k, 0.97 @ 40k, 0.98 @ 50k; on two fresh sets of 512 goals 0.969 and
+# 0.975 @ 50k. 627 s wall for 50k frames on 2 CPU cores shared with other jobs (threads=1): noisy.
 #   python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles seed=0 \
 #       out=runs/tracker/four_obstacles
 env:
@@ -16,11 +17,11 @@ sac:
   hidden: 128
   depth: 2
   gamma: 0.98
-  lr: 3.0e-4
+  lr: 1.0e-3
   batch_size: 256
   alpha_init: 0.1
   her_ratio: 0.8
-steps: 40000
+steps: 50000
 num_envs: 16
 frames_per_batch: 400
 utd: 1.0
