@@ -100,8 +100,16 @@ def test_write_report_keeps_the_summary_schema_exact(metrics, tmp_path) -> None:
     assert list(written) == ["apartment"]
     columns = {"delta_c", "spearman_rho", "r_norm", "sse_ratio"}
     assert all(set(row) == columns for row in written["apartment"].values())
-    assert json.loads(paths["provenance"].read_text())["commands"] == ["python x"]
+    assert json.loads(paths["provenance"].read_text())["by_env"]["apartment"]["commands"] == ["python x"]
     assert "Point Apartment (paper: Point Habitat)" in paths["markdown"].read_text()
+    # a second call for another map adds to the report instead of replacing it
+    other = {"contour": {"momo": dict(written["apartment"]["momo"])}}
+    paths = write_report(tmp_path / "out", other, {"seeds": [1]})
+    written = json.loads(paths["summary"].read_text())
+    assert set(written) == {"apartment", "contour"}
+    provenance = json.loads(paths["provenance"].read_text())["by_env"]
+    assert provenance["apartment"]["seeds"] == [0] and provenance["contour"]["seeds"] == [1]
+    assert "Point Contour" in paths["markdown"].read_text()
     with pytest.raises(ReportError, match="lacks"):
         write_report(tmp_path / "out2", {"contour": {"momo": {"delta_c": 1.0}}}, {})
 

@@ -116,21 +116,13 @@ def markdown_report(
         "protocol). n/a: undefined (flat curve, or no IvI reference); —: the paper gives no number.",
         "",
     ]
-    if provenance:
-        grid = provenance.get("delta_grid")
-        facts = [f"{k}: {provenance[k]}" for k in ("seeds", "queries") if k in provenance]
-        machine = provenance.get("machine")
-        if isinstance(machine, Mapping):  # the fields a reader compares runs by
-            shown = {k: machine.get(k) for k in ("host", "cpu_count", "torch", "cuda", "git_commit")}
-            facts.append("machine: " + ", ".join(f"{k} {v}" for k, v in shown.items() if v is not None))
-        elif machine:
-            facts.append(f"machine: {machine}")
-        if grid:
-            facts.append(f"Δ grid: {grid}")
-        if facts:
-            lines += ["; ".join(facts), ""]
+    by_env = (provenance or {}).get("by_env")
+    if provenance and not isinstance(by_env, Mapping):
+        lines += _facts(provenance)
     for env, methods in summary.items():
         lines += [f"## {ENV_TITLES.get(env, env)}", ""]
+        if isinstance(by_env, Mapping) and isinstance(by_env.get(env), Mapping):
+            lines += _facts(by_env[env])
         lines.append("| method | " + " | ".join(COLUMN_TITLES[c] for c in COLUMNS) + " |")
         lines.append("|---|" + "---:|" * len(COLUMNS))
         for method in _ordered(list(methods)):
@@ -144,15 +136,56 @@ def markdown_report(
     return "\n".join(lines)
 
 
+def _facts(provenance: Mapping[str, Any]) -> list[str]:
+    """One line of the facts a reader compares runs by (seeds, queries, machine, Δ grid)."""
+    lines: list[str] = []
+    if provenance:
+        grid = provenance.get("delta_grid")
+        facts = [f"{k}: {provenance[k]}" for k in ("seeds", "queries") if k in provenance]
+        machine = provenance.get("machine")
+        if isinstance(machine, Mapping):  # the fields a reader compares runs by
+            shown = {k: machine.get(k) for k in ("host", "cpu_count", "torch", "cuda", "git_commit")}
+            facts.append("machine: " + ", ".join(f"{k} {v}" for k, v in shown.items() if v is not None))
+        elif machine:
+            facts.append(f"machine: {machine}")
+        if grid:
+            facts.append(f"Δ grid: {grid}")
+        if facts:
+            lines += ["; ".join(facts), ""]
+    return lines
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise ReportError(f"{path} is not valid JSON ({e}); move it away to write a new report") from e
+    return data if isinstance(data, dict) else {}
+
+
 def write_report(
     out_dir: str | Path,
     summary: Mapping[str, Mapping[str, Mapping[str, Any]]],
     provenance: Mapping[str, Any],
     paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER_POINT,
+    merge: bool = True,
 ) -> dict[str, Path]:
     """Write ``summary.json`` ({env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}),
-    ``provenance.json`` and ``summary.md`` under ``out_dir`` (each atomically)."""
+    ``provenance.json`` and ``summary.md`` under ``out_dir`` (each atomically).
+
+    With ``merge`` (default) the envs of an earlier report in ``out_dir`` that this one does not cover are
+    kept, so maps reproduced by separate calls add up; provenance is then kept per env (``by_env``).
+    """
     out_dir = Path(out_dir)
+    if merge:
+        old_summary = _read_json(out_dir / "summary.json")
+        old_prov = _read_json(out_dir / "provenance.json")
+        by_env = dict(old_prov.get("by_env", {})) if isinstance(old_prov.get("by_env"), Mapping) else {}
+        by_env.update({env: dict(provenance) for env in summary})
+        summary = {**{e: m for e, m in old_summary.items() if e not in summary}, **summary}
+        provenance = {"by_env": {e: by_env[e] for e in summary if e in by_env}}
     for env, methods in summary.items():
         for method, row in methods.items():
             missing = [c for c in COLUMNS if c not in row]
