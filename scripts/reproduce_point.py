@@ -22,7 +22,11 @@ records the same command and checkpoint files. Finally it writes, under ``--resu
 - ``provenance.json``: the commands, seeds, machine, steps and wall times (kept apart so the summary's
   schema stays exact);
 - ``summary.md``: the table beside the paper's values (NOTES §4; the paper's Point Habitat = apartment);
-- ``<map>/metrics.json`` and ``<map>/*.png``: copies of evaluate's outputs.
+- ``<map>/metrics.json`` and ``<map>/*.png``: copies of evaluate's outputs;
+- with ``--closed-loop``: ``closed_loop.json`` (``{env: {tracker: {spearman_delta_cvar, min_success,
+  spearman_delta_steps}}}`` for MoMo's plans, trackers ``sac`` and ``pd``), ``closed_loop.md`` and
+  ``<map>/closed_loop/``. The tracker is ``<trackers-dir>/<map>/tracker.pt``, trained by the committed
+  recipe (``configs/tracker/point.yaml``) when missing.
 """
 
 from __future__ import annotations
@@ -45,7 +49,12 @@ sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
 
 from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
 from momo_rl.config import CONFIG_DIR, ConfigError, load_config, to_dict  # noqa: E402
-from momo_rl.evaluation.report import load_summary, write_report  # noqa: E402
+from momo_rl.evaluation.report import (  # noqa: E402
+    load_closed_loop_table,
+    load_summary,
+    write_closed_loop_report,
+    write_report,
+)
 from momo_rl.io import atomic_write_json  # noqa: E402
 
 MAPS = ("four_obstacles", "contour", "apartment")
@@ -73,6 +82,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--queries", type=int, default=100, help="evaluation queries per map (default 100)")
     p.add_argument("--eval-seed", type=int, default=0, help="seed of the query set and bootstrap")
     p.add_argument("--eval-args", default="", help="extra evaluate arguments, one shell-quoted string")
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also train (if missing) a SAC tracker per map and run evaluate --closed-loop on "
+                        "MoMo's plans; writes <results>/closed_loop.json")
+    p.add_argument("--trackers-dir", default="runs/tracker",
+                   help="<dir>/<map>/tracker.pt (default runs/tracker)")
+    p.add_argument("--tracker-set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+                   help="extra train_tracker overrides (e.g. steps=20000)")
     p.add_argument("--no-progress", action="store_true", help="no training progress bars")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = p.parse_args(argv)
@@ -221,6 +237,38 @@ class Pipeline:
         return out
 
 
+    # -- 4. closed loop (beyond the paper) -------------------------------------------------------------
+    def tracker(self, map_name: str) -> Path:
+        out = Path(self.args.trackers_dir) / map_name
+        argv = [sys.executable, _rel(REPO_ROOT / "train_tracker.py"), "--config",
+                _rel(CONFIG_DIR / "tracker" / "point.yaml"), f"env.map={map_name}", "seed=0", f"out={out}",
+                *self.args.tracker_set]
+        if (out / "tracker.pt").exists():
+            self.command(argv, f"{map_name}/tracker", "tracker trained")
+        else:
+            self.command(argv + (["resume=true"] if latest_checkpoint(out) else []), f"{map_name}/tracker")
+        return out / "tracker.pt"
+
+    def closed_loop(self, map_name: str, dataset: Path, momo: list[Path], tracker: Path) -> Path:
+        out = self.runs / map_name / "eval_closed_loop"
+        argv = [sys.executable, "-m", "momo_rl.evaluation.cli", "--checkpoints",
+                *[f"momo={_rel(r)}" for r in momo], "--dataset", str(dataset), "--delta", self.args.delta,
+                "--queries", str(self.args.queries), "--seed", str(self.args.eval_seed),
+                *shlex.split(self.args.eval_args), "--closed-loop", "--tracker", str(tracker),
+                "--out", str(out)]
+        inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for r in momo),
+                  "tracker": str(tracker)}
+        stamp = self.runs / map_name / "eval_closed_loop.json"
+        key = f"{map_name}/evaluate_closed_loop"
+        if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
+            self.command(argv, key, "evaluated with these checkpoints")
+            return out
+        self.command(argv + (["--overwrite"] if out.exists() else []), key)
+        if not self.args.dry_run:
+            atomic_write_json(stamp, inputs)
+        return out
+
+
 def machine() -> dict[str, Any]:
     import torch
 
@@ -248,6 +296,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     methods = list(dict.fromkeys([*args.methods, REFERENCE]))  # IvI: the SSE reference
     results = Path(args.results)
     evaluated: dict[str, Path] = {}
+    closed: dict[str, Path] = {}
     datasets: dict[str, Path] = {}
     trained: dict[str, dict[str, Path]] = {}
     t0 = time.perf_counter()
@@ -256,6 +305,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         runs = {m: [pipe.train(map_name, m, s, dataset) for s in args.seeds] for m in methods}
         trained[map_name] = {f"{m}-s{s}": r for m, dirs in runs.items() for s, r in zip(args.seeds, dirs)}
         evaluated[map_name] = pipe.evaluate(map_name, dataset, runs)
+        if args.closed_loop and "momo" in runs:
+            closed[map_name] = pipe.closed_loop(map_name, dataset, runs["momo"], pipe.tracker(map_name))
     if args.dry_run:
         return 0
 
@@ -293,6 +344,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         "data_dir": args.data_dir,
     }
     paths = write_report(results, summary, provenance)
+    if closed:
+        tables = {}
+        for map_name, eval_dir in closed.items():
+            tables[map_name] = load_closed_loop_table(eval_dir / "metrics.json")
+            copy = results / map_name / "closed_loop"
+            copy.mkdir(parents=True, exist_ok=True)
+            for f in [eval_dir / "metrics.json", *sorted(eval_dir.glob("*.png"))]:
+                shutil.copy2(f, copy / f.name)
+        paths.update(write_closed_loop_report(results, tables, provenance))
     print(paths["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0

@@ -182,3 +182,22 @@ def test_reproduce_refuses_a_run_trained_with_another_recipe(tmp_path, monkeypat
     (run / "config.json").write_text(json.dumps({**cfg, "batch_size": 3}))
     with pytest.raises(SystemExit, match=r"another config \(batch_size\)"):
         script.main(args)
+
+
+def test_closed_loop_report_reads_the_table_and_merges_envs(tmp_path) -> None:
+    from momo_rl.evaluation.report import load_closed_loop_table, write_closed_loop_report
+
+    row = {"spearman_delta_cvar": 0.95, "min_success": 0.97, "spearman_delta_steps": -0.9, "extra": 1}
+    metrics = {"closed_loop": {"table": {"momo": {"sac": row, "pd": row}}}}
+    (tmp_path / "m.json").write_text(json.dumps(metrics))
+    table = load_closed_loop_table(tmp_path / "m.json")
+    assert set(table) == {"sac", "pd"} and "extra" not in table["sac"]
+    write_closed_loop_report(tmp_path / "out", {"four_obstacles": table}, {"seeds": [0]})
+    paths = write_closed_loop_report(tmp_path / "out", {"contour": table}, {"seeds": [1]})
+    written = json.loads(paths["closed_loop"].read_text())
+    assert set(written) == {"four_obstacles", "contour"}
+    assert written["contour"]["pd"]["min_success"] == 0.97
+    assert "| Point Contour | sac | 0.95" in paths["closed_loop_markdown"].read_text()
+    (tmp_path / "open.json").write_text(json.dumps({"methods": {}}))
+    with pytest.raises(ReportError, match="--closed-loop"):
+        load_closed_loop_table(tmp_path / "open.json")

@@ -202,3 +202,45 @@ def write_report(
     text = markdown_report(clean, paper, provenance)
     paths["markdown"] = atomic_write_bytes(out_dir / "summary.md", text.encode())
     return paths
+
+
+CLOSED_LOOP_COLUMNS = ("spearman_delta_cvar", "min_success", "spearman_delta_steps")
+
+
+def load_closed_loop_table(path: str | Path, method: str = "momo") -> dict[str, dict[str, Any]]:
+    """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps}}`` of ``method``'s plans, read
+    from an ``evaluate --closed-loop`` metrics.json."""
+    metrics = _read_json(Path(path))
+    table = ((metrics.get("closed_loop") or {}).get("table") or {}).get(method)
+    if not isinstance(table, Mapping):
+        raise ReportError(f"{path} has no closed-loop table for {method!r} "
+                          "(was evaluate run with --closed-loop?)")
+    return {tracker: {c: row.get(c) for c in CLOSED_LOOP_COLUMNS} for tracker, row in table.items()}
+
+
+def write_closed_loop_report(out_dir: str | Path, tables: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                             provenance: Mapping[str, Any]) -> dict[str, Path]:
+    """``closed_loop.json`` ({env: {tracker: {...}}}, merged with an earlier one's other envs),
+    ``closed_loop_provenance.json`` and ``closed_loop.md`` under ``out_dir``."""
+    out_dir = Path(out_dir)
+    merged = {**_read_json(out_dir / "closed_loop.json"), **{e: dict(t) for e, t in tables.items()}}
+    old = _read_json(out_dir / "closed_loop_provenance.json").get("by_env", {})
+    by_env = {**(old if isinstance(old, Mapping) else {}), **{e: dict(provenance) for e in tables}}
+    lines = ["# Point closed loop: MoMo plans executed by a tracker", "",
+             "Spearman(Δ, realized CVaR_0.9) should be positive (higher Δ, more risk), success high at "
+             "every Δ, Spearman(Δ, steps to goal) negative (higher Δ, shorter routes). Issue bars on four "
+             "obstacles: "
+             "≥ 0.9, ≥ 90 %, ≤ −0.8.", "",
+             "| env | tracker | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) |",
+             "|---|---|---:|---:|---:|"]
+    for env, trackers in merged.items():
+        for tracker, row in trackers.items():
+            cells = " | ".join(_fmt(row.get(c)) for c in CLOSED_LOOP_COLUMNS)
+            lines.append(f"| {ENV_TITLES.get(env, env)} | {tracker} | {cells} |")
+    return {
+        "closed_loop": atomic_write_json(out_dir / "closed_loop.json", merged),
+        "closed_loop_provenance": atomic_write_json(out_dir / "closed_loop_provenance.json",
+                                                    {"by_env": by_env}),
+        "closed_loop_markdown": atomic_write_bytes(out_dir / "closed_loop.md",
+                                                   ("\n".join(lines) + "\n").encode()),
+    }
