@@ -76,6 +76,10 @@ class Config:
     seed: int = 0
     device: str = "cpu"
     threads: int = 0  # torch.set_num_threads (0: torch's default)
+    # Flush subnormal floats to zero on the CPU: after a few thousand steps MoMo's activations and Adam
+    # moments hold subnormals that take the CPU's slow path (measured: 354-442 ms -> 80-141 ms per B = 128
+    # step on this machine). No effect on CUDA kernels.
+    flush_denormal: bool = True
     compile: bool = False  # torch.compile the loss (pays a one-off compile time)
     compile_mode: str = "default"  # torch.compile mode: default | reduce-overhead | max-autotune ...
     log_every: int = 100
@@ -105,8 +109,9 @@ class Config:
 
 
 # Keys a resumed run may change; anything else must match the checkpoint (model, loss, data, optimiser).
-RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "compile", "compile_mode", "log_every",
-                  "checkpoint_every", "keep_checkpoints", "progress", "wandb", "wandb_project", "wandb_mode",
+RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "flush_denormal", "compile",
+                  "compile_mode", "log_every", "checkpoint_every", "keep_checkpoints", "progress", "wandb",
+                  "wandb_project", "wandb_mode",
                   "verify_dataset", "out_dir", "dataset")
 METRICS = ("step", "loss", "accuracy", "l2", "multiplier", "steps_per_s", "elapsed_s")
 
@@ -204,6 +209,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     cfg.validate()
     if cfg.threads:
         torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(cfg.flush_denormal)
     device = torch.device(cfg.device)
     seed_everything(cfg.seed)
 

@@ -93,6 +93,7 @@ class CsvLog:
 def main(argv: list[str] | None = None) -> dict[str, float]:
     cfg = parse_config(TrackerConfig, argv)
     torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
     device = torch.device(cfg.device)
     out = Path(cfg.out)
 

@@ -281,6 +281,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     deltas = parse_deltas(args.delta)
     if args.threads:
         torch.set_num_threads(args.threads)
+    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
     device = args.device
     try:
         dataset = load_dataset(args.dataset, split="held", verify=not args.no_verify)
