@@ -78,8 +78,20 @@ def parse_config(schema: type[T], argv: Sequence[str] | None = None) -> T:
     """Command-line form of :func:`load_config` (``argv`` defaults to ``sys.argv[1:]``)."""
     import sys
 
-    files, overrides = split_argv(sys.argv[1:] if argv is None else argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if "-h" in argv or "--help" in argv:
+        print(config_help(schema, sys.modules["__main__"].__doc__))
+        raise SystemExit(0)
+    files, overrides = split_argv(argv)
     return load_config(schema, files, overrides)
+
+
+def config_help(schema: type, doc: str | None = None) -> str:
+    """``--help`` text: the script's docstring, the calling convention and every key with its default."""
+    usage = "usage: --config FILE [--config FILE ...] key=value [key.sub=value ...]"
+    defaults = OmegaConf.to_yaml(OmegaConf.structured(schema)).rstrip()
+    parts = ((doc or "").strip(), usage, "keys and defaults:\n" + defaults)
+    return "\n\n".join(part for part in parts if part)
 
 
 def to_dict(cfg: Any) -> dict[str, Any]:

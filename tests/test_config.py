@@ -34,3 +34,13 @@ def test_bad_input_is_named():
         load_config(Cfg, ["/does/not/exist.yaml"])
     with pytest.raises(ConfigError):
         split_argv(["--bogus"])
+
+
+def test_help_lists_every_key_and_exits_cleanly(capsys):
+    from momo_rl.config import parse_config
+
+    with pytest.raises(SystemExit) as exit_info:
+        parse_config(Cfg, ["--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert "lr: 0.0003" in out and "width: 64" in out and "--config FILE" in out
