@@ -8,7 +8,7 @@ model:
   kind: momo
   obs_dim: 4
   latent_dim: 4
-steps: 20000
+steps: 10000
 batch_size: 128
 checkpoint_every: 2500
 log_every: 100

@@ -1,4 +1,4 @@
-# CPU recipe (2 cores) for Point four_obstacles: a starting point, to be tuned by measurement (issue 3).
+# CPU recipe for Point four_obstacles (2 cores): 20k steps at B = 128, ~29 min at ~11.5 steps/s (measured, 1 thread).
 # python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=momo
 # GPU (the paper's recipe): add --config configs/repr/gpu.yaml
 # compile=true: measured ~1.7x faster MoMo steps on this CPU (1 thread, loaded machine) after a one-off
