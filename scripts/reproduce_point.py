@@ -32,6 +32,7 @@ records the same command and checkpoint files. Finally it writes, under ``--resu
 from __future__ import annotations
 
 import argparse
+import fcntl
 import json
 import os
 import platform
@@ -157,7 +158,13 @@ class Pipeline:
         # Wall time of the step; a resumed run adds to the time its earlier part took.
         earlier = self.timings.get(key, 0.0) if resume else 0.0
         self.timings[key] = round(earlier + time.perf_counter() - t0, 1)
-        atomic_write_json(self.timings_file, self.timings)
+        # Several reproduction calls (one per map, in parallel) share this file: merge under a lock
+        # instead of writing back what this process read at its start.
+        self.timings_file.parent.mkdir(parents=True, exist_ok=True)
+        with open(self.timings_file.with_suffix(".lock"), "w") as lock:
+            fcntl.flock(lock, fcntl.LOCK_EX)
+            on_disk = json.loads(self.timings_file.read_text()) if self.timings_file.exists() else {}
+            atomic_write_json(self.timings_file, {**on_disk, key: self.timings[key]})
 
     # -- 1. data --------------------------------------------------------------------------------------
     def dataset(self, map_name: str) -> Path:

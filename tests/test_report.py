@@ -201,3 +201,16 @@ def test_closed_loop_report_reads_the_table_and_merges_envs(tmp_path) -> None:
     (tmp_path / "open.json").write_text(json.dumps({"methods": {}}))
     with pytest.raises(ReportError, match="--closed-loop"):
         load_closed_loop_table(tmp_path / "open.json")
+
+
+def test_parallel_reproduction_calls_keep_each_others_timings(tmp_path) -> None:
+    import argparse
+    import sys
+
+    script = load_reproduce_script()
+    args = argparse.Namespace(runs_dir=str(tmp_path / "runs"), dry_run=False)
+    first, second = script.Pipeline(args), script.Pipeline(args)  # both read an empty file at start
+    first.command([sys.executable, "-c", "pass"], key="four_obstacles/momo-s0")
+    second.command([sys.executable, "-c", "pass"], key="contour/momo-s0")
+    timings = json.loads((tmp_path / "runs" / "timings.json").read_text())
+    assert set(timings) == {"four_obstacles/momo-s0", "contour/momo-s0"}
