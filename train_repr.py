@@ -256,6 +256,9 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     step = 0
     if resume_from is not None:
         ckpt = load_checkpoint(resume_from, map_location=device)
+        if "exported_from" in ckpt.extra:
+            raise CheckpointError(f"{resume_from} is a weights-only export (no optimizer or RNG state): "
+                                  "it loads for planning but cannot resume training")
         check_compatible(ckpt, config=config_dict, dataset_hash=dataset.content_hash,
                          kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
         model.load_state_dict(ckpt.state["model"])

@@ -142,6 +142,28 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
                       dataset_hash=p["dataset_hash"], scaler=p["scaler"], extra=p["extra"], path=path)
 
 
+def export_checkpoint(src: str | Path, dst: str | Path, keep: Iterable[str] = ("model", "dual"),
+                      overwrite: bool = False) -> Path:
+    """Write a weights-only copy of ``src`` (file or run directory) to ``dst``, for shipping.
+
+    Keeps the ``keep`` states, the config, the Δ scaler, the dataset hash and ``extra``; drops the optimizer
+    and RNG states (a third of the size of a representation checkpoint), so the copy loads for inference
+    (:func:`load_representation`) but cannot be resumed. ``extra["exported_from"]`` records the source.
+    """
+    ckpt = load_checkpoint(src)
+    dst = Path(dst)
+    if dst.exists() and not overwrite:
+        raise FileExistsError(f"{dst} exists: pass overwrite=True to replace it")
+    missing = [k for k in keep if k not in ckpt.state]
+    if missing:
+        raise CheckpointError(f"{ckpt.path} has no {missing} state to export")
+    dropped = sorted(set(ckpt.state) - set(keep))
+    extra = {**ckpt.extra, "exported_from": {"path": str(ckpt.path), "step": ckpt.step, "dropped": dropped}}
+    return save_checkpoint(dst, kind=ckpt.kind, step=ckpt.step, config=ckpt.config,
+                           state={k: ckpt.state[k] for k in keep}, rng=None, dataset_hash=ckpt.dataset_hash,
+                           scaler=ckpt.scaler, extra=extra)
+
+
 def checkpoint_path(run_dir: str | Path, step: int) -> Path:
     return Path(run_dir) / "checkpoints" / f"step_{step:09d}.pt"
 

@@ -25,12 +25,8 @@ refused unless ``--overwrite``, and only a folder this demo made (it holds ``dem
 
 To ship checkpoints made by the committed recipes (full dataset, CPU MoMo recipe, tracker recipe)::
 
-    python datasets/generate.py --config configs/datasets/four_obstacles.yaml
-    python train_repr.py --config configs/repr/four_obstacles.yaml model.kind=momo
-    python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles out=runs/tracker/fo
-    mkdir -p checkpoints/point/four_obstacles && cd checkpoints/point/four_obstacles
-    cp ../../../runs/repr/four_obstacles-momo-s0/checkpoints/step_000010000.pt momo.pt
-    cp ../../../runs/tracker/fo/tracker.pt tracker.pt
+    python scripts/reproduce_point.py --maps four_obstacles --closed-loop
+    python scripts/ship_checkpoints.py --maps four_obstacles      # weights-only momo.pt, tracker.pt
 """
 
 from __future__ import annotations

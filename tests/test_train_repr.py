@@ -13,6 +13,7 @@ from momo_rl.checkpoint import (
     CheckpointError,
     capture_rng_state,
     check_compatible,
+    export_checkpoint,
     latest_checkpoint,
     load_checkpoint,
     load_representation,
@@ -113,6 +114,24 @@ def test_checkpoint_round_trip_gives_identical_encodings(datasets, tmp_path):
     obs, delta = torch.randn(5, 4), torch.rand(5, 1)
     assert torch.equal(m.encode(obs, delta), back.encode(obs, delta))
     assert torch.equal(m.transition(delta), back.transition(delta))
+
+
+def test_weights_only_export_plans_the_same_and_refuses_to_resume(datasets, tmp_path):
+    run = train_repr.main(_cfg(datasets[0], tmp_path / "run", "steps=5"))
+    shipped = export_checkpoint(run, tmp_path / "momo.pt")
+    assert shipped.stat().st_size < 0.6 * latest_checkpoint(run).stat().st_size  # no optimizer state
+    obs, delta = torch.randn(9, 4), torch.rand(9)
+    assert torch.equal(load_representation(run).encode(obs, delta),
+                       load_representation(shipped).encode(obs, delta))
+    assert load_checkpoint(shipped).extra["exported_from"]["dropped"] == ["optimizer"]
+    with pytest.raises(FileExistsError, match="overwrite"):
+        export_checkpoint(run, shipped)
+    copy = tmp_path / "copy" / "checkpoints"
+    copy.mkdir(parents=True)
+    (copy / "step_000000005.pt").write_bytes(shipped.read_bytes())  # a user resumes from the export
+    (copy.parent / "config.json").write_bytes((run / "config.json").read_bytes())
+    with pytest.raises(CheckpointError, match="weights-only export"):
+        train_repr.main(_cfg(datasets[0], copy.parent, "steps=10", "resume=true"))
 
 
 def test_corrupt_truncated_and_foreign_checkpoints_are_clear_errors(tmp_path):

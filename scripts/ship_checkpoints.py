@@ -1,0 +1,82 @@
+"""Copy the reproduction's MoMo representation and SAC tracker of each Point map into ``checkpoints/``.
+
+    python scripts/ship_checkpoints.py --maps four_obstacles,contour,apartment [--overwrite]
+
+Reads ``runs/point/<map>/momo-s0`` (its latest checkpoint, made by ``scripts/reproduce_point.py`` with the
+committed CPU recipe) and ``runs/tracker/<map>/tracker.pt`` (``configs/tracker/point.yaml``), and writes
+``checkpoints/point/<map>/momo.pt`` as a weights-only export (no optimizer or RNG state:
+``momo_rl.checkpoint.export_checkpoint``), ``tracker.pt`` as is, and ``source.json`` saying where they came
+from (step, config, dataset hash, git commit). An existing shipped file is kept unless ``--overwrite``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import subprocess
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+
+from momo_rl.checkpoint import export_checkpoint, latest_checkpoint, load_checkpoint  # noqa: E402
+from momo_rl.io import atomic_write_bytes, atomic_write_json  # noqa: E402
+
+
+def rel(path: Path) -> str:
+    path = path.resolve()
+    return str(path.relative_to(REPO_ROOT) if path.is_relative_to(REPO_ROOT) else path)
+
+
+def git_commit() -> str | None:
+    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
+    return out.stdout.strip() or None
+
+
+def ship(map_name: str, runs: Path, trackers: Path, dest: Path, overwrite: bool) -> Path:
+    run = runs / map_name / "momo-s0"
+    src = latest_checkpoint(run)
+    tracker_src = trackers / map_name / "tracker.pt"
+    if src is None:
+        raise SystemExit(f"no MoMo checkpoint in {run}: run scripts/reproduce_point.py --maps {map_name}")
+    if not tracker_src.exists():
+        raise SystemExit(f"no tracker at {tracker_src}: run scripts/reproduce_point.py --maps {map_name} "
+                         "--closed-loop")
+    out = dest / map_name
+    targets = [out / "momo.pt", out / "tracker.pt", out / "source.json"]
+    if not overwrite and any(t.exists() for t in targets):
+        raise SystemExit(f"{out} already holds shipped checkpoints: pass --overwrite to replace them")
+    out.mkdir(parents=True, exist_ok=True)
+    export_checkpoint(src, out / "momo.pt", overwrite=True)
+    tracker = load_checkpoint(tracker_src)  # verifies the checksum before it is copied
+    atomic_write_bytes(out / "tracker.pt", tracker_src.read_bytes())
+    rep = load_checkpoint(out / "momo.pt")
+    atomic_write_json(out / "source.json", {
+        "momo": {"from": rel(src),
+                 "step": rep.step, "dataset_hash": rep.dataset_hash, "config": rep.config},
+        "tracker": {"from": rel(tracker_src), "step": tracker.step, "config": tracker.config},
+        "git_commit": git_commit(),
+        "made_by": f"python scripts/reproduce_point.py --maps {map_name} --closed-loop; "
+                   f"python scripts/ship_checkpoints.py --maps {map_name}",
+    })
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--maps", default="four_obstacles,contour,apartment")
+    p.add_argument("--runs-dir", default=str(REPO_ROOT / "runs" / "point"))
+    p.add_argument("--trackers-dir", default=str(REPO_ROOT / "runs" / "tracker"))
+    p.add_argument("--out", default=str(REPO_ROOT / "checkpoints" / "point"))
+    p.add_argument("--overwrite", action="store_true")
+    args = p.parse_args(argv)
+    for name in args.maps.split(","):
+        out = ship(name, Path(args.runs_dir), Path(args.trackers_dir), Path(args.out), args.overwrite)
+        sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.2f} MB" for f in sorted(out.iterdir()))
+        print(f"{name}: {out} ({sizes})")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
