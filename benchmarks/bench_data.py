@@ -138,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
     gen = _generate_module()
     result: dict[str, Any] = {
         "machine": machine(),
-        "note": "2-core CPU shared with other work: timings are noisy",
+        # above the core count, other work shared the CPU and the timings are disturbed
+        "load_average_1min": {"start": round(os.getloadavg()[0], 2)},
+        "command": "python benchmarks/bench_data.py " + " ".join(sys.argv[1:] if argv is None else argv),
     }
     generation = bench_generation(cfg, gen)
     result["generation_transitions_per_s"] = generation["transitions_per_s"]
@@ -168,6 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"{rates['buffer_pairs_per_s']:,.0f} pairs/s (make_pair_buffer + sample_pairs), "
                 f"{rates['fast_pairs_per_s']:,.0f} pairs/s (PairSampler fast path)"
             )
+    result["load_average_1min"]["end"] = round(os.getloadavg()[0], 2)
     out = REPO_ROOT / cfg.out if not Path(cfg.out).is_absolute() else Path(cfg.out)
     atomic_write_json(out, result)
     print(f"wrote {out}")

@@ -19,8 +19,10 @@ n = 12 waypoints.
 from __future__ import annotations
 
 import argparse
+import os
 import platform
 import statistics
+import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -50,8 +52,6 @@ def cpu_name() -> str:
 def machine(device: str) -> str:
     if device.startswith("cuda"):
         return f"{torch.cuda.get_device_name(device)} (torch {torch.__version__})"
-    import os
-
     threads = torch.get_num_threads()
     return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {threads} torch threads (torch {torch.__version__})"
 
@@ -143,6 +143,8 @@ def main() -> None:
         "batch1000_cold_ms": round(batch_cold, 3),
         "solve_ms_by_n": {k: round(v, 3) for k, v in solve.items()},
         "solve_ms_per_waypoint": {k: round(v / int(k), 4) for k, v in solve.items()},
+        "load_average_1min_at_end": round(os.getloadavg()[0], 2),  # > cores: timings are disturbed
+        "command": "python benchmarks/bench_planning.py " + " ".join(sys.argv[1:]),
     }
     for k, v in result.items():
         print(f"{k}: {v}")
