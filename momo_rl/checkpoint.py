@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from momo_rl.io import atomic_write_bytes
+from momo_rl.io import ExistsError, atomic_write_bytes
 
 MAGIC = b"MOMO-RL-CKPT-v1\n"
 FORMAT = 1
@@ -153,7 +153,7 @@ def export_checkpoint(src: str | Path, dst: str | Path, keep: Iterable[str] = ("
     ckpt = load_checkpoint(src)
     dst = Path(dst)
     if dst.exists() and not overwrite:
-        raise FileExistsError(f"{dst} exists: pass overwrite=True to replace it")
+        raise ExistsError(f"{dst} exists: pass overwrite=True to replace it")
     missing = [k for k in keep if k not in ckpt.state]
     if missing:
         raise CheckpointError(f"{ckpt.path} has no {missing} state to export")

@@ -69,14 +69,13 @@ class DemoRecipe:
 
 
 RECIPES: dict[str, DemoRecipe] = {
-    # Aimed at ≤ 15 min on 2 quiet cores (estimated from ~120 ms per MoMo step at batch 128 and the
-    # tracker recipe's ≤ 20 min for 60k frames; not yet timed on a quiet machine): 1,500 trajectories
-    # (~360k transitions, 150 held out, ~10 s), 2.5k MoMo steps (~5 min; the throwaway prototype started
-    # to modulate from ~5k), a SAC tracker of ≤ 20k frames stopped at 95 % success (≤ ~7 min), 30 queries
-    # × 11 Δ open and closed loop (~1-2 min).
+    # ≤ 15 min on 2 quiet cores, by measurement: 2.5k MoMo steps on 1,500 trajectories took 5.0 min in
+    # all (2.2 min of training at ~19 steps/s) but did not modulate (ΔC 0.02); hence 4,000 trajectories
+    # (~1M transitions, ~7 s) and 10k steps (~9 min), a SAC tracker of ≤ 20k frames stopped at 95 %
+    # success (~2.5 min), 30 queries × 11 Δ open and closed loop (~30 s).
     "small": DemoRecipe(
-        dataset=("collect.n_trajectories=1500", "collect.n_agents=256"),
-        representation=("steps=2500", "batch_size=128", "checkpoint_every=500", "threads=2"),
+        dataset=("collect.n_trajectories=4000", "collect.n_agents=256"),
+        representation=("steps=10000", "batch_size=128", "checkpoint_every=1000", "threads=2"),
         tracker=("steps=20000", "target_success=0.95", "eval_every=4000", "eval_episodes=128", "threads=2"),
         queries=30,
         deltas="0..1",
