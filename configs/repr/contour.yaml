@@ -1,8 +1,8 @@
-# CPU recipe (2 cores) for Point contour: a starting point, to be tuned by measurement (issue 3).
+# CPU recipe (2 cores) for Point contour: 10k steps at B = 128, measured rho 0.97 (seed 0, 100 queries), ~14 min at ~12 steps/s (1 thread, beside another run).
 # python train_repr.py --config configs/repr/contour.yaml model.kind=momo
 # GPU (the paper's recipe): add --config configs/repr/gpu.yaml
-# compile=true: measured ~1.7x faster MoMo steps on this CPU (1 thread, loaded machine) after a one-off
-# compile of 1-2.5 minutes.
+# compile=true: MoMo steps at B = 128 / 256 take 47 / 118 ms instead of 54 / 197 ms (2 threads, quiet;
+# results/benchmarks/train_step_compile.json) after a one-off compile of about a minute.
 dataset: data/contour
 model:
   kind: momo
