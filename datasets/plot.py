@@ -25,7 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-from momo_rl.config import ConfigError, load_config  # noqa: E402
+from momo_rl.config import ConfigError, config_help, load_config  # noqa: E402
 from momo_rl.data.dataset import OfflineDataset, load_dataset  # noqa: E402
 from momo_rl.envs.costs import obstacle_distance, risk_cost  # noqa: E402
 from momo_rl.envs.maps import GridMap, load_map  # noqa: E402
@@ -199,6 +199,10 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(argv: list[str]) -> int:
+    if "-h" in argv or "--help" in argv:
+        print(config_help(PlotConfig, __doc__).replace(
+            "usage: --config FILE [--config FILE ...]", "usage: datasets/plot.py DATASET_DIR"))
+        return 0
     paths = [a for a in argv if "=" not in a]
     if len(paths) != 1:
         raise ConfigError("usage: datasets/plot.py DATASET_DIR [out=FILE.png] [split=train] [n_per_level=25]")

@@ -120,3 +120,5 @@ def test_plot_writes_a_png(datasets, tmp_path, capsys) -> None:
     with pytest.raises(ConfigError):
         plot_mod._main([str(datasets["contour"]), "n_per_levle=3"])
     assert np.isfinite([r["mean_cost"] for r in summary["levels"]]).all()
+    assert plot_mod.main(["--help"]) == 0  # help, not "no dataset directory at --help"
+    assert "usage: datasets/plot.py DATASET_DIR" in capsys.readouterr().out
