@@ -49,7 +49,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
 
 from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
-from momo_rl.config import CONFIG_DIR, ConfigError, load_config, to_dict  # noqa: E402
+from momo_rl.config import CONFIG_DIR, ConfigError, git_commit, load_config, to_dict  # noqa: E402
 from momo_rl.evaluation.report import (  # noqa: E402
     load_closed_loop_table,
     load_summary,
@@ -279,15 +279,10 @@ class Pipeline:
 def machine() -> dict[str, Any]:
     import torch
 
-    try:
-        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True,
-                                check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        commit = None
     return {"host": platform.node(), "platform": platform.platform(), "cpu": platform.processor() or None,
             "cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
             "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-            "git_commit": commit}
+            "git_commit": git_commit()}
 
 
 def dataset_facts(path: Path) -> dict[str, Any]:

@@ -12,7 +12,6 @@ from (step, config, dataset hash, git commit). An existing shipped file is kept 
 from __future__ import annotations
 
 import argparse
-import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -21,17 +20,13 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
 from momo_rl.checkpoint import export_checkpoint, latest_checkpoint, load_checkpoint  # noqa: E402
+from momo_rl.config import git_commit  # noqa: E402
 from momo_rl.io import atomic_write_bytes, atomic_write_json  # noqa: E402
 
 
 def rel(path: Path) -> str:
     path = path.resolve()
     return str(path.relative_to(REPO_ROOT) if path.is_relative_to(REPO_ROOT) else path)
-
-
-def git_commit() -> str | None:
-    out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=REPO_ROOT, capture_output=True, text=True)
-    return out.stdout.strip() or None
 
 
 def ship(map_name: str, runs: Path, trackers: Path, dest: Path, overwrite: bool) -> Path:
