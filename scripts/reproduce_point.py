@@ -3,6 +3,7 @@
     python scripts/reproduce_point.py                           # all three maps, all methods, seed 0
     python scripts/reproduce_point.py --maps four_obstacles --seeds 0,1,2
     python scripts/reproduce_point.py --dry-run                 # print the commands, run nothing
+    python scripts/reproduce_point.py --from-checkpoints checkpoints/point   # closed loop, shipped models
 
 For each map it runs the project's own command lines (each printed before it runs):
 
@@ -90,6 +91,10 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
                    help="<dir>/<map>/tracker.pt (default runs/tracker)")
     p.add_argument("--tracker-set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
                    help="extra train_tracker overrides (e.g. steps=20000)")
+    p.add_argument("--from-checkpoints", metavar="DIR",
+                   help="closed loop only, on pretrained checkpoints DIR/<map>/{momo,tracker}.pt (the "
+                        "shipped ones: checkpoints/point): no training, no open-loop table; implies "
+                        "--closed-loop")
     p.add_argument("--no-progress", action="store_true", help="no training progress bars")
     p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     args = p.parse_args(argv)
@@ -105,6 +110,12 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         p.error(f"--data-workers must be >= 1, got {args.data_workers}")
     if args.queries < 1:
         p.error(f"--queries must be >= 1, got {args.queries}")
+    if args.from_checkpoints:
+        args.closed_loop = True
+        for map_name in args.maps:
+            for name in ("momo.pt", "tracker.pt"):
+                if not (path := Path(args.from_checkpoints) / map_name / name).is_file():
+                    p.error(f"--from-checkpoints: {path} does not exist")
     return args
 
 
@@ -263,7 +274,8 @@ class Pipeline:
                 "--queries", str(self.args.queries), "--seed", str(self.args.eval_seed),
                 *shlex.split(self.args.eval_args), "--closed-loop", "--tracker", str(tracker),
                 "--out", str(out)]
-        inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for r in momo),
+        inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
+                                                          for r in momo),
                   "tracker": str(tracker)}
         stamp = self.runs / map_name / "eval_closed_loop.json"
         key = f"{map_name}/evaluate_closed_loop"
@@ -292,6 +304,22 @@ def dataset_facts(path: Path) -> dict[str, Any]:
     return {"path": str(path), **{k: meta.get(k) for k in keys}, "scaler": scaler}
 
 
+def _command(argv: Sequence[str] | None) -> str:
+    return shlex.join([sys.executable, *sys.argv]) if argv is None else shlex.join(["reproduce_point", *argv])
+
+
+def write_closed_loop(results: Path, closed: dict[str, Path], provenance: dict[str, Any]) -> dict[str, Path]:
+    """closed_loop.{json,md} and copies of each map's closed-loop metrics and plots under ``results``."""
+    tables = {}
+    for map_name, eval_dir in closed.items():
+        tables[map_name] = load_closed_loop_table(eval_dir / "metrics.json")
+        copy = results / map_name / "closed_loop"
+        copy.mkdir(parents=True, exist_ok=True)
+        for f in [eval_dir / "metrics.json", *sorted(eval_dir.glob("*.png"))]:
+            shutil.copy2(f, copy / f.name)
+    return write_closed_loop_report(results, tables, provenance)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = parse_args(argv)
     pipe = Pipeline(args)
@@ -302,6 +330,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     datasets: dict[str, Path] = {}
     trained: dict[str, dict[str, Path]] = {}
     t0 = time.perf_counter()
+    if args.from_checkpoints:
+        for map_name in args.maps:
+            ckpts = Path(args.from_checkpoints) / map_name
+            closed[map_name] = pipe.closed_loop(map_name, pipe.dataset(map_name), [ckpts / "momo.pt"],
+                                                ckpts / "tracker.pt")
+        if args.dry_run:
+            return 0
+        provenance = {"command": _command(argv), "commands": pipe.log,
+                      "from_checkpoints": args.from_checkpoints, "queries": args.queries,
+                      "eval_seed": args.eval_seed, "delta_grid": args.delta, "wall_s": pipe.timings,
+                      "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+        paths = write_closed_loop(results, closed, provenance)
+        print(paths["closed_loop_markdown"].read_text())
+        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+        return 0
     for map_name in args.maps:
         dataset = datasets[map_name] = pipe.dataset(map_name)
         runs = {m: [pipe.train(map_name, m, s, dataset) for s in args.seeds] for m in methods}
@@ -324,8 +367,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                         for name, r in runs.items()} for map_name, runs in trained.items()}
     protocol = json.loads((next(iter(evaluated.values())) / "metrics.json").read_text())["protocol"]
     provenance = {
-        "command": shlex.join([sys.executable, *sys.argv]) if argv is None else shlex.join(["reproduce_point",
-                                                                                           *argv]),
+        "command": _command(argv),
         "commands": pipe.log,
         "seeds": args.seeds,
         "eval_seed": args.eval_seed,
@@ -347,14 +389,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     }
     paths = write_report(results, summary, provenance)
     if closed:
-        tables = {}
-        for map_name, eval_dir in closed.items():
-            tables[map_name] = load_closed_loop_table(eval_dir / "metrics.json")
-            copy = results / map_name / "closed_loop"
-            copy.mkdir(parents=True, exist_ok=True)
-            for f in [eval_dir / "metrics.json", *sorted(eval_dir.glob("*.png"))]:
-                shutil.copy2(f, copy / f.name)
-        paths.update(write_closed_loop_report(results, tables, provenance))
+        paths.update(write_closed_loop(results, closed, provenance))
     print(paths["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0

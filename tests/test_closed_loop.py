@@ -102,6 +102,15 @@ def test_step_budget_moves_past_an_unreachable_waypoint(room):
     assert stuck == cfg.waypoint_steps
 
 
+def test_waypoints_already_inside_the_radius_are_passed_in_one_step(room):
+    # A padded plan (its last waypoint repeated) loses no steps on the copies.
+    cfg = ClosedLoopConfig(max_steps=600)
+    r = roll_out(PDTracker(), room, *plans([CLEAR[0], CLEAR[0], CLEAR[0], CLEAR[1]]), cfg=cfg)
+    idx = r.waypoint_index[0, : int(r.steps[0])]
+    assert bool(r.success[0])
+    assert set(idx.tolist()) == {0, 3, 4}  # 0 → 3 at once: the copies of waypoint 0 are skipped
+
+
 def test_follower_composes_with_torchrl_rollout(room):
     start, waypoints, goal = plans(CLEAR)
     base = make_goal_env(room, 1, sample_goals=False)
@@ -176,7 +185,7 @@ def test_evaluate_hook_reports_every_method_and_tracker(room, tmp_path):
     plans = np.concatenate([hug_then_clear, np.zeros_like(hug_then_clear)], -1)  # observations [x, y, 0, 0]
     obs = lambda xy: torch.tensor([[*xy, 0.0, 0.0]] * 2)  # noqa: E731
     args = Namespace(tracker=[], bootstrap=50, seed=0, plot_queries=1, switch_radius=0.25, waypoint_steps=100,
-                     goal_radius=0.25, max_steps=600)
+                     goal_radius=0.25, max_steps=600, refine=False)
     context = SimpleNamespace(
         args=args, dataset=SimpleNamespace(meta={"alpha": 0.9}), grid_map=load_map(room.map),
         queries=QueryPair(start=obs(START), goal=obs(GOAL)), deltas=deltas,
@@ -193,3 +202,32 @@ def test_evaluate_hook_reports_every_method_and_tracker(room, tmp_path):
     args.tracker = [str(tmp_path / "missing.pt")]
     with pytest.raises(EvaluationError, match="missing.pt"):
         evaluate(context)
+
+
+def test_evaluate_hook_repairs_a_plan_through_the_block(room, tmp_path):
+    from argparse import Namespace
+
+    from momo_rl.evaluation.closed_loop import evaluate
+
+    through = np.array([[[(-1.0, 0.0, 0, 0), (1.0, 0.0, 0, 0)]]], dtype=np.float32)  # [Q=1, K=1, n=2, 4]
+    over = np.array([(-1.0, 0.0), (-1.0, 1.25), (1.0, 1.25), (1.0, 0.0)])  # a demonstration over the block
+    pieces = [np.linspace(a, b, 20, endpoint=False) for a, b in zip(over[:-1], over[1:])]
+    xy = np.concatenate([*pieces, over[-1:]])
+    demo = torch.tensor(np.concatenate([xy, np.zeros_like(xy)], 1), dtype=torch.float32)
+    td = {"observation": demo, "delta": torch.full((len(demo), 1), 0.5),
+          "episode": torch.zeros(len(demo), dtype=torch.long)}
+    dataset = SimpleNamespace(meta={"alpha": 0.9}, td=td)
+    args = Namespace(tracker=[], bootstrap=20, seed=0, plot_queries=0, switch_radius=0.25, waypoint_steps=100,
+                     goal_radius=0.25, max_steps=400)
+    obs = lambda xy: torch.tensor([[*xy, 0.0, 0.0]])  # noqa: E731
+    context = SimpleNamespace(
+        args=args, dataset=dataset, grid_map=load_map(room.map), queries=QueryPair(start=obs(START),
+        goal=obs(GOAL)), deltas=[0.5], results={"momo": [SimpleNamespace(plans=through)]}, out_dir=tmp_path,
+        device="cpu")
+    report = evaluate(context)
+    assert report["refine"]["momo"]["plans_blocked_before"] == {"0.5": 1.0}
+    assert report["refine"]["momo"]["plans_blocked_after"] == {"0.5": 0.0}
+    assert report["methods"]["momo"]["pd"]["min_success"] == 1.0
+    with np.load(tmp_path / "closed_loop.npz") as f:
+        assert f["momo/pd/positions"][0, :, 1].max() > 1.0  # it went over the block, as demonstrated
+        assert f["momo/pd/contact_steps"][0] == 0

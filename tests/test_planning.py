@@ -336,6 +336,22 @@ def test_momo_plans_by_the_solve_under_the_queried_delta_and_decodes_under_it() 
     assert all(planner.planner.is_cached(float(v)) for v in pref.unique())
 
 
+def test_waypoint_count_can_be_overridden_per_call() -> None:
+    rep = LinearMoMo()
+    support_obs, support_delta = make_support()
+    five = MoMoPlanner(rep, support_obs, support_delta, n_waypoints=5)
+    two = MoMoPlanner(rep, support_obs, support_delta, n_waypoints=2)
+    s0, sg = queries(4)
+    pref = torch.tensor([0.0, 0.3, 0.3, 1.0])
+    got, got_z = five.plan(s0, sg, pref, n_waypoints=2)
+    want, want_z = two.plan(s0, sg, pref)
+    assert got.shape == (4, 2, 4)
+    assert torch.equal(got, want) and torch.equal(got_z, want_z)
+    assert five.plan(s0, sg, pref)[0].shape == (4, 5, 4)  # the per-call n did not replace the cached one
+    with pytest.raises(ValueError, match="n_waypoints"):
+        five.plan(s0, sg, pref, n_waypoints=0)
+
+
 def test_state_augmented_baselines_decode_among_states_with_their_own_delta() -> None:
     support_obs, support_delta = make_support()
     s0, sg = queries(4)

@@ -6,6 +6,7 @@ arbitrary states with the exact function the environment reports in ``info["cost
 
 - ``obstacle_distance``: exact Euclidean distance from the agent centre to the nearest obstacle surface
   (the merged obstacle rectangles of the map, border walls included); 0 inside an obstacle.
+- ``segment_clearance``: the smallest obstacle distance along straight segments (a plan's legs).
 - ``risk_cost``: proximity maps δ = (1 − d_o/θ)·1(d_o < θ) ∈ [0, 1]; field maps the Gaussian-mixture value.
 """
 
@@ -68,6 +69,25 @@ def obstacle_distance(xy: Array, grid_map: GridMap) -> Array:
     if isinstance(xy, torch.Tensor):
         return _rect_distance_torch(xy, rects)
     return _rect_distance_np(xy, rects)
+
+
+def segment_clearance(
+    a: torch.Tensor, b: torch.Tensor, grid_map: GridMap, spacing: float = 0.05
+) -> torch.Tensor:
+    """[S, 2], [S, 2] -> [S]: min obstacle distance over points at most ``spacing`` apart on each segment a→b.
+
+    Exact at the sample points; between them the true minimum is at most ``spacing / 2`` lower.
+    """
+    if a.shape != b.shape or a.dim() != 2 or a.shape[-1] != 2:
+        raise ValueError(f"segments need a, b of one shape [S, 2], got {tuple(a.shape)}, {tuple(b.shape)}")
+    if not spacing > 0:
+        raise ValueError(f"spacing must be > 0, got {spacing}")
+    if a.shape[0] == 0:
+        return a.new_zeros(0)
+    k = int(torch.ceil((b - a).norm(dim=-1).max() / spacing).item()) + 1
+    t = torch.linspace(0.0, 1.0, max(k, 2), dtype=a.dtype, device=a.device)[None, :, None]
+    points = a[:, None] + t * (b - a)[:, None]  # [S, k, 2]
+    return obstacle_distance(points, grid_map).amin(dim=1)
 
 
 def proximity_cost(distance: Array, theta: float) -> Array:

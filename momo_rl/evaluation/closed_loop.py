@@ -3,10 +3,12 @@
 The plan is held by a TorchRL transform, :class:`WaypointFollower`, on top of the batched goal env
 (``policies/goal_env.py``, all rollouts stepped at once in one MuJoCo model). It writes the tracker's
 ``goal`` at every step: the current waypoint, advanced once the agent is within ``switch_radius`` of it
-or has spent ``waypoint_steps`` steps on it; after the last waypoint the query's goal, and the rollout
-terminates once the agent is within ``goal_radius`` of it. Trackers are ``TensorDictModule``s reading
-``observation`` and ``goal`` and writing ``action``: the SAC tracker (``policies.sac.load_tracker``) or
-the PD controller (:class:`PDTracker`, ``policies/pd.py``).
+(past every following waypoint already that close, in the same step) or has spent ``waypoint_steps``
+steps on it; after the last waypoint the query's goal, and the rollout terminates once the agent is
+within ``goal_radius`` of it. Before execution, legs of a plan that cut through an obstacle are replaced
+by demonstrated passages at the plan's Δ (``momo_rl.planning.refine``; ``--no-refine`` turns it off).
+Trackers are ``TensorDictModule``s reading ``observation`` and ``goal`` and writing ``action``: the SAC
+tracker (``policies.sac.load_tracker``) or the PD controller (:class:`PDTracker`, ``policies/pd.py``).
 
 Per rollout (:func:`roll_out`): the realised trajectory, per-step costs δ of the states reached (the
 quantity the dataset labels are made of), realised CVaR_α with the dataset's α
@@ -14,7 +16,7 @@ quantity the dataset labels are made of), realised CVaR_α with the dataset's α
 censored value, read it together with success) and steps in contact with an obstacle.
 :func:`summarize_closed_loop` aggregates per Δ (means with bootstrap CIs over queries, success rates) and
 ranks: Spearman(Δ, mean realised CVaR) and Spearman(Δ, mean steps to goal).
-:func:`evaluate` is the ``evaluate --closed-loop`` hook (the open-loop plans are reused as they are).
+:func:`evaluate` is the ``evaluate --closed-loop`` hook (the open-loop plans, repaired as above).
 """
 
 from __future__ import annotations
@@ -36,6 +38,7 @@ from torchrl.envs.utils import step_mdp
 
 from momo_rl.data.cvar import cvar
 from momo_rl.evaluation.metrics import summarize_costs
+from momo_rl.planning.refine import Demonstrations, RefineConfig, refine_plans
 from policies.goal_env import GoalEnvConfig, make_goal_env
 from policies.pd import PDConfig, pd_action
 
@@ -50,6 +53,7 @@ __all__ = [
     "make_tracker",
     "plot_executed",
     "plot_realized_curves",
+    "refine_summary",
     "roll_out",
     "summarize_closed_loop",
 ]
@@ -65,6 +69,10 @@ class ClosedLoopConfig:
     # metres: > 0 feeds the tracker a point at most this far towards its waypoint (0: the waypoint itself);
     # keeps far waypoints of a poor plan inside the SAC tracker's training range (goals <= ~2.5 m away)
     lookahead: float = 1.0
+    # repair legs that cut through obstacles with demonstrated passages before executing
+    # (momo_rl.planning.refine); the open-loop metrics always use the unrepaired plans
+    refine: bool = True
+    refine_clearance: float = RefineConfig.clearance
 
     def validate(self) -> None:
         if not (self.switch_radius > 0 and self.goal_radius > 0):
@@ -75,6 +83,7 @@ class ClosedLoopConfig:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
         if self.lookahead < 0:
             raise ValueError(f"lookahead must be >= 0 (0: off), got {self.lookahead}")
+        RefineConfig(clearance=self.refine_clearance).validate()
 
 
 class WaypointFollower(Transform):
@@ -146,8 +155,13 @@ class WaypointFollower(Transform):
         self.steps_on += 1
         on_waypoint = self.index < self.n_waypoints
         advance = on_waypoint & ((dist <= self.switch_radius) | (self.steps_on >= self.waypoint_steps))
-        self.index[advance] += 1
-        self.steps_on[advance] = 0
+        for _ in range(self.n_waypoints):  # pass every waypoint already inside the radius in one step
+            if not advance.any():
+                break
+            self.index[advance] += 1
+            self.steps_on[advance] = 0
+            dist = (pos - self._current()).norm(dim=-1)
+            advance = (self.index < self.n_waypoints) & (dist <= self.switch_radius)
         at_goal = (pos - self.targets[:, -1]).norm(dim=-1) <= self.goal_radius
         arrived = (self.index == self.n_waypoints) & at_goal
         next_tensordict.set("goal", self._fed(pos))
@@ -338,6 +352,22 @@ def summarize_closed_loop(
 
 # -- plots ----------------------------------------------------------------------------------------------
 
+def refine_summary(refined: Any, n_queries: int, deltas: Sequence[float], wall_s: float) -> dict[str, Any]:
+    """What plan repair did, per Δ: share of plans with a blocked leg before and after, waypoints added."""
+    k = len(deltas)
+
+    def by_delta(x: torch.Tensor) -> dict[str, float]:
+        grid = x.double().reshape(n_queries, k).mean(0)
+        return {f"{d:.6g}": round(float(v), 4) for d, v in zip(deltas, grid)}
+
+    return {
+        "plans_blocked_before": by_delta(refined.blocked_before > 0),
+        "plans_blocked_after": by_delta(refined.blocked_after > 0),
+        "waypoints_added_mean": by_delta(refined.inserted),
+        "wall_s": round(wall_s, 2),
+    }
+
+
 def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch.Tensor, goals: torch.Tensor,
                   n_queries: int, deltas: Sequence[float], queries: int = 4, max_deltas: int = 6,
                   title: str = "") -> Any:
@@ -443,6 +473,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=ClosedLoopConfig.lookahead,
         help="metres: feed the tracker a carrot at most this far towards its waypoint (0: the waypoint)",
     )
+    g.add_argument(
+        "--no-refine",
+        dest="refine",
+        action="store_false",
+        help="execute the plans as decoded: do not replace legs that cut through obstacles by "
+        "demonstrated passages (momo_rl.planning.refine)",
+    )
+    g.add_argument(
+        "--refine-clearance",
+        type=float,
+        default=ClosedLoopConfig.refine_clearance,
+        help="metres: a leg closer than this to an obstacle is repaired",
+    )
 
 
 def evaluate(context: Any) -> dict[str, Any]:
@@ -459,6 +502,8 @@ def evaluate(context: Any) -> dict[str, Any]:
         max_steps=getattr(args, "max_steps", ClosedLoopConfig.max_steps),
         alpha=alpha,
         lookahead=getattr(args, "lookahead", ClosedLoopConfig.lookahead),
+        refine=getattr(args, "refine", ClosedLoopConfig.refine),
+        refine_clearance=getattr(args, "refine_clearance", ClosedLoopConfig.refine_clearance),
     )
     try:
         cfg.validate()
@@ -490,14 +535,34 @@ def evaluate(context: Any) -> dict[str, Any]:
             "plans": "the open-loop plans of each method's first checkpoint",
             "costs": "δ of the state reached at each step, up to arrival (or max_steps)",
             "steps_to_goal": "max_steps for a failed rollout (censored)",
+            "refine": (dataclasses.asdict(RefineConfig(clearance=cfg.refine_clearance)) if cfg.refine
+                       else None),
         },
         "methods": {},
+        "refine": {},
     }
     arrays: dict[str, np.ndarray] = {}
+    demonstrations = Demonstrations.from_dataset(context.dataset) if cfg.refine else None
+    preference = torch.as_tensor(context.deltas, dtype=torch.float32).repeat(q)
     for method, seeds in context.results.items():
         plans = torch.as_tensor(seeds[0].plans, dtype=torch.float32)  # [Q, K, n, obs_dim]
-        waypoints = plans[..., goal_index].reshape(q * k, plans.shape[2], len(goal_index))
+        plans = plans.reshape(q * k, plans.shape[2], plans.shape[3])
         report["methods"][method] = {}
+        if demonstrations is not None:
+            tic = time.perf_counter()
+            refined = refine_plans(
+                queries.start.cpu().float().repeat_interleave(k, 0),
+                plans,
+                queries.goal.cpu().float().repeat_interleave(k, 0),
+                preference,
+                demonstrations,
+                context.grid_map,
+                RefineConfig(clearance=cfg.refine_clearance),
+            )
+            report["refine"][method] = refine_summary(refined, q, context.deltas,
+                                                                 time.perf_counter() - tic)
+            plans = refined.waypoints
+        waypoints = plans[..., goal_index]
         for tname, tracker in trackers.items():
             r = roll_out(tracker, env_cfg, starts, waypoints, goals, cfg, context.device, context.grid_map)
             summary = summarize_closed_loop(r, q, context.deltas, n_boot=args.bootstrap, seed=args.seed)

@@ -1,4 +1,5 @@
-"""Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`."""
+"""Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`,
+and plan repair for execution (`refine_plans`)."""
 
 from momo_rl.planning.decoding import SupportEmbeddings, SupportIndex, nearest_neighbours
 from momo_rl.planning.gauss_markov import (
@@ -14,11 +15,15 @@ from momo_rl.planning.gauss_markov import (
     information_vector,
 )
 from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_delta, check_positions
+from momo_rl.planning.refine import Demonstrations, RefineConfig, RefinedPlans, refine_plans
 
 __all__ = [
+    "Demonstrations",
     "GaussMarkovFactor",
     "LatentPlanner",
     "MoMoPlanner",
+    "RefineConfig",
+    "RefinedPlans",
     "SupportEmbeddings",
     "SupportIndex",
     "check_delta",
@@ -33,4 +38,5 @@ __all__ = [
     "gauss_markov_waypoints",
     "information_vector",
     "nearest_neighbours",
+    "refine_plans",
 ]

@@ -69,6 +69,12 @@ def check_positions(xy: np.ndarray, grid_map: Any, what: str) -> None:
         )
 
 
+def _check_waypoints(n: Any) -> int:
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise ValueError(f"n_waypoints must be a positive int, got {n!r}")
+    return n
+
+
 class LatentPlanner(nn.Module):
     """The planner as a plain module: ``forward(observation, goal, preference) -> (waypoints, latents)``.
 
@@ -101,8 +107,7 @@ class LatentPlanner(nn.Module):
             raise ValueError(
                 f"representation.plans_by must be one of {PLANS_BY}, got {representation.plans_by!r}"
             )
-        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 1:
-            raise ValueError(f"n_waypoints must be a positive int, got {n_waypoints!r}")
+        _check_waypoints(n_waypoints)
         obs_dim = int(representation.obs_dim)
         support_obs = torch.as_tensor(support_obs)
         if support_obs.dim() != 2 or support_obs.shape[1] != obs_dim or support_obs.shape[0] == 0:
@@ -135,7 +140,7 @@ class LatentPlanner(nn.Module):
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
         self._support = self._make_support()
-        self._operators: OrderedDict[float | None, tuple[Tensor, Tensor]] = OrderedDict()
+        self._operators: OrderedDict[tuple[float | None, int], tuple[Tensor, Tensor]] = OrderedDict()
 
     # -- which embedding each kind uses ------------------------------------------------------------
     @property
@@ -173,19 +178,22 @@ class LatentPlanner(nn.Module):
         return self._support.cached(delta if self.decodes_under_query_delta else None)
 
     # -- planning ---------------------------------------------------------------------------------
-    def plan_operator(self, delta: float | None) -> tuple[Tensor, Tensor]:
-        """(P, Q) [n, d_z, d_z] with latent waypoints z_k = P_k z_0 + Q_k z_g at this Δ (cached per Δ).
+    def plan_operator(self, delta: float | None, n: int | None = None) -> tuple[Tensor, Tensor]:
+        """(P, Q) [n, d_z, d_z] with latent waypoints z_k = P_k z_0 + Q_k z_g at this Δ (cached per Δ, n).
+
+        ``n``: number of waypoints (``n_waypoints`` by default).
 
         Gauss-Markov: the posterior mean's linear map for A_Δ (one factorisation per Δ); interpolation:
         P_k = (1 − k/(n+1)) I, Q_k = k/(n+1) I.
         """
         rep = self.representation
         key = float(np.float32(delta)) if (rep.conditioned and delta is not None) else None
-        hit = self._operators.get(key)
+        n = self.n_waypoints if n is None else _check_waypoints(n)
+        hit = self._operators.get((key, n))
         if hit is not None:
-            self._operators.move_to_end(key)
+            self._operators.move_to_end((key, n))
             return hit
-        n, d = self.n_waypoints, int(rep.latent_dim)
+        d = int(rep.latent_dim)
         device, dtype = self.support_obs.device, self.support_obs.dtype
         if rep.plans_by == "interpolation":
             frac = torch.arange(1, n + 1, dtype=dtype, device=device).reshape(n, 1, 1) / (n + 1)
@@ -204,14 +212,16 @@ class LatentPlanner(nn.Module):
                 )
             P, Q = gauss_markov_operator(A.to(self.solve_dtype), n, float(rep.norm_target))
             ops = (P.to(dtype), Q.to(dtype))
-        self._operators[key] = ops
+        self._operators[(key, n)] = ops
         if len(self._operators) > self.cache_size:
             self._operators.popitem(last=False)
         return ops
 
-    def forward(self, observation: Tensor, goal: Tensor, preference: Tensor) -> tuple[Tensor, Tensor]:
+    def forward(
+        self, observation: Tensor, goal: Tensor, preference: Tensor, n_waypoints: int | None = None
+    ) -> tuple[Tensor, Tensor]:
         """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
-        latents [..., n, d_z]."""
+        latents [..., n, d_z]; ``n_waypoints`` overrides n for this call."""
         obs_dim = self.support_obs.shape[1]
         if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
             raise ValueError(
@@ -236,7 +246,8 @@ class LatentPlanner(nn.Module):
         s0 = observation.reshape(-1, obs_dim).to(device, dtype)
         sg = goal.reshape(-1, obs_dim).to(device, dtype)
         pref = preference.reshape(-1).to(device, dtype)
-        n, d = self.n_waypoints, int(self.representation.latent_dim)
+        n = self.n_waypoints if n_waypoints is None else _check_waypoints(n_waypoints)
+        d = int(self.representation.latent_dim)
         waypoints = torch.empty((s0.shape[0], n, obs_dim), dtype=dtype, device=device)
         latents = torch.empty((s0.shape[0], n, d), dtype=dtype, device=device)
         groups = [pref.unique()] if self.representation.conditioned else [pref[:1]]
@@ -249,7 +260,7 @@ class LatentPlanner(nn.Module):
                 shared = pref.new_tensor(value) if self.representation.conditioned else None
                 ends = self.representation.encode(torch.cat([q0, qg]), shared)
                 z0, zg = ends.split(q0.shape[0])
-                P, Q = self.plan_operator(value)
+                P, Q = self.plan_operator(value, n)
                 z = apply_operator(P, Q, z0, zg)
                 idx, _ = self.support_index(value).query(z, self.knn)
                 decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
@@ -287,11 +298,18 @@ class MoMoPlanner(TensorDictModule):
     def planner(self) -> LatentPlanner:
         return self.module  # type: ignore[return-value]
 
-    def plan(self, observation: Tensor, goal: Tensor, preference: Tensor | float) -> tuple[Tensor, Tensor]:
-        """Tensor form: (waypoints [..., n, obs_dim], latents [..., n, d_z]); a float Δ applies to all."""
+    def plan(
+        self,
+        observation: Tensor,
+        goal: Tensor,
+        preference: Tensor | float,
+        n_waypoints: int | None = None,
+    ) -> tuple[Tensor, Tensor]:
+        """Tensor form: (waypoints [..., n, obs_dim], latents [..., n, d_z]); a float Δ applies to all;
+        ``n_waypoints`` overrides the planner's n for this call."""
         pref = torch.as_tensor(preference, dtype=observation.dtype, device=observation.device)
         if pref.dim() == 0:
             if math.isnan(float(pref)):
                 check_delta(pref)
             pref = pref.expand(observation.shape[:-1])
-        return self.planner(observation, goal, pref)
+        return self.planner(observation, goal, pref, n_waypoints)
