@@ -93,11 +93,19 @@ def test_blocked_leg_becomes_the_passage_at_the_plans_preference(room):
         out.waypoints.shape[1] - short, -1))
 
 
-def test_preference_band_falls_back_to_every_trajectory(room):
-    start, waypoints, goal = plans(1)
-    out = refine_plans(start, waypoints, goal, torch.tensor([0.5]), demos((CLOSE, 0.9), (WIDE, 0.1)), room)
-    assert out.blocked_after.item() == 0
-    assert out.waypoints[0, :, 1].max() == pytest.approx(0.7, abs=0.06)  # none within ±0.15: the shortest
+def test_passages_are_matched_to_the_preference_before_length(room):
+    start, waypoints, goal = plans(3)
+    trajectories = demos((CLOSE, 0.9), (WIDE, 0.5))
+    out = refine_plans(start, waypoints, goal, torch.tensor([0.0, 0.5, 0.8]), trajectories, room)
+    assert out.blocked_after.tolist() == [0, 0, 0]
+    tops = out.waypoints[:, :, 1].amax(1)
+    # Δ = 0: none within ±0.15, the best match (0.5) wins over the shorter, risk-tolerant passage;
+    # Δ = 0.5: its own; Δ = 0.8: the close passage (0.9)
+    torch.testing.assert_close(tops, torch.tensor([2.0, 2.0, 0.7]), atol=0.06, rtol=0)
+    # equally good matches: the shorter passage
+    tie = demos((CLOSE, 0.9), (WIDE, 0.1))
+    out = refine_plans(start[:1], waypoints[:1], goal[:1], torch.tensor([0.5]), tie, room)
+    assert out.waypoints[0, :, 1].max() == pytest.approx(0.7, abs=0.06)
 
 
 def test_leg_without_a_passage_is_left_alone(room):

@@ -6,8 +6,10 @@ block). A tracker that steers straight at the next waypoint then presses against
 rollout's step budget runs out. :func:`refine_plans` checks every leg (start → w_1 → … → w_n → goal)
 against the map, and replaces a leg a → b whose straight segment comes closer than ``clearance`` to an
 obstacle by the shortest *demonstrated* passage: a stretch τ[i..j] of one held-out trajectory that starts
-within ``radius`` of a and ends within ``radius`` of b, taken from trajectories whose Δ lies within
-``delta_tolerance`` of the plan's Δ (from all trajectories when none does), kept every ``spacing`` metres.
+within ``radius`` of a and ends within ``radius`` of b, among the passages whose trajectory Δ is within
+``delta_tolerance`` of the best match to the plan's Δ, kept every ``spacing`` metres. (Matching Δ first
+matters: on the four-obstacle map no passage within ±0.15 of Δ exists for about half the blocked legs of
+plans at Δ ≤ 0.2; taking the shortest of all passages there executed cautious plans along risky ones.)
 Held-out trajectories are collision-free, and the passage is chosen at the plan's preference, so the
 repaired plan keeps both the route the plan chose and its risk attitude; the map only says *which* legs
 need it. A leg with no passage is left as it is.
@@ -38,7 +40,7 @@ class RefineConfig:
     # (0.1 = the Point agent's radius: the ball passes without touching)
     clearance: float = 0.1
     radius: float = 0.5  # metres: a passage starts and ends this close to the leg's two ends
-    delta_tolerance: float = 0.15  # passages from trajectories with |Δ_τ − Δ| within this, when any exist
+    delta_tolerance: float = 0.15  # passages with |Δ_τ − Δ| at most this above the best-matching one
     spacing: float = 0.5  # metres of path between the passage states kept as waypoints
     rounds: int = 2  # legs still blocked after a round (e.g. a → τ[i]) are tried again, this many times
     goal_dims: tuple[int, int] = (0, 1)  # observation dims that are the map position
@@ -124,9 +126,9 @@ def _passage(
     i, j = i[same], j[same]
     if i.numel() == 0:
         return None
-    close = (demos.delta[j] - delta).abs() <= cfg.delta_tolerance
-    if close.any():
-        i, j = i[close], j[close]
+    gap = (demos.delta[j] - delta).abs()
+    close = gap <= gap.min() + cfg.delta_tolerance  # the passages that best match the plan's Δ
+    i, j = i[close], j[close]
     best = int(torch.argmin(j - i))
     rows = torch.arange(int(i[best]), int(j[best]) + 1, device=xy.device)
     path = xy[rows]
