@@ -17,7 +17,7 @@ For each map it runs the project's own command lines (each printed before it run
 
 Resumable: a run whose latest checkpoint has reached its configured steps is not retrained (a partial one
 is resumed with ``resume=true``), and an evaluation is not redone while ``<runs-dir>/<map>/eval.json``
-records the same command and checkpoint files. Finally it writes, under ``--results``:
+records the same command, checkpoint files and git commit. Finally it writes, under ``--results``:
 
 - ``summary.json``: exactly ``{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}``;
 - ``provenance.json``: the commands, seeds, machine, steps and wall times (kept apart so the summary's
@@ -243,7 +243,8 @@ class Pipeline:
         argv += ["--dataset", str(dataset), "--delta", self.args.delta, "--queries", str(self.args.queries),
                  "--seed", str(self.args.eval_seed), *shlex.split(self.args.eval_args), "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for d in runs.values()
-                                                          for r in d if r.exists())}
+                                                          for r in d if r.exists()),
+                  "code": git_commit()}  # a new commit re-evaluates (committed code is what results cite)
         stamp = self.runs / map_name / "eval.json"
         key = f"{map_name}/evaluate"
         if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
@@ -276,7 +277,7 @@ class Pipeline:
                 "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
                                                           for r in momo),
-                  "tracker": str(tracker)}
+                  "tracker": str(tracker), "code": git_commit()}
         stamp = self.runs / map_name / "eval_closed_loop.json"
         key = f"{map_name}/evaluate_closed_loop"
         if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
