@@ -214,3 +214,21 @@ def test_parallel_reproduction_calls_keep_each_others_timings(tmp_path) -> None:
     second.command([sys.executable, "-c", "pass"], key="contour/momo-s0")
     timings = json.loads((tmp_path / "runs" / "timings.json").read_text())
     assert set(timings) == {"four_obstacles/momo-s0", "contour/momo-s0"}
+
+
+def test_reproduce_from_checkpoints_runs_only_the_closed_loop(tmp_path, monkeypatch, capsys) -> None:
+    script = load_reproduce_script()
+    monkeypatch.chdir(tmp_path)
+    shipped = tmp_path / "shipped" / "contour"
+    shipped.mkdir(parents=True)
+    (shipped / "momo.pt").write_bytes(b"")
+    args = ["--maps", "contour", "--from-checkpoints", "shipped", "--dry-run"]
+    with pytest.raises(SystemExit):  # no tracker.pt: refused before anything runs
+        script.parse_args(args)
+    assert "shipped/contour/tracker.pt does not exist" in capsys.readouterr().err
+    (shipped / "tracker.pt").write_bytes(b"")
+    assert script.main(args) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and "datasets/generate.py" in lines[0]  # data, then one closed-loop evaluation
+    assert "--checkpoints momo=shipped/contour/momo.pt" in lines[1] and "--closed-loop" in lines[1]
+    assert "--tracker shipped/contour/tracker.pt" in lines[1] and "train_repr" not in "\n".join(lines)
