@@ -129,3 +129,24 @@ def test_bad_inputs_are_refused(room):
         Demonstrations(CLOSE[:3], torch.zeros(3), torch.tensor([0, 1, 0]))
     with pytest.raises(ValueError, match="clearance"):
         refine_plans(start, waypoints, goal, torch.tensor([0.5]), d, room, RefineConfig(clearance=-1.0))
+
+
+def test_plan_repair_chains_after_a_planner_in_a_tensordict_pipeline(room):
+    from tensordict import TensorDict
+    from tensordict.nn import TensorDictModule, TensorDictSequential
+
+    start, waypoints, goal = plans(2)
+    fixed_planner = TensorDictModule(lambda obs, g: waypoints, in_keys=["observation", "goal"],
+                                     out_keys=["waypoints"])
+    from momo_rl.planning import PlanRepair
+
+    pipeline = TensorDictSequential(fixed_planner, PlanRepair(demos((CLOSE, 0.9), (WIDE, 0.1)), room))
+    td = TensorDict({"observation": start, "goal": goal, "preference": torch.tensor([[0.9], [0.1]])},
+                    batch_size=[2])
+    out = pipeline(td)
+    direct = refine_plans(start, waypoints, goal, torch.tensor([0.9, 0.1]), demos((CLOSE, 0.9), (WIDE, 0.1)),
+                          room)
+    assert torch.equal(out["waypoints"], direct.waypoints)
+    assert torch.equal(out["waypoints_length"], direct.lengths)
+    with pytest.raises(ValueError, match="one batch dim"):
+        PlanRepair(demos((CLOSE, 0.9)), room)(td.unsqueeze(0))

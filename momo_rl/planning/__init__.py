@@ -15,13 +15,14 @@ from momo_rl.planning.gauss_markov import (
     information_vector,
 )
 from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_delta, check_positions
-from momo_rl.planning.refine import Demonstrations, RefineConfig, RefinedPlans, refine_plans
+from momo_rl.planning.refine import Demonstrations, PlanRepair, RefineConfig, RefinedPlans, refine_plans
 
 __all__ = [
     "Demonstrations",
     "GaussMarkovFactor",
     "LatentPlanner",
     "MoMoPlanner",
+    "PlanRepair",
     "RefineConfig",
     "RefinedPlans",
     "SupportEmbeddings",

@@ -27,11 +27,13 @@ from dataclasses import dataclass
 from typing import Any
 
 import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torch import Tensor
 
 from momo_rl.envs.costs import segment_clearance
 
-__all__ = ["Demonstrations", "RefineConfig", "RefinedPlans", "refine_plans"]
+__all__ = ["Demonstrations", "PlanRepair", "RefineConfig", "RefinedPlans", "refine_plans"]
 
 
 @dataclass
@@ -210,3 +212,40 @@ def refine_plans(
         blocked_before=before.cpu(),
         blocked_after=after.cpu(),
     )
+
+
+class PlanRepair(TensorDictModuleBase):
+    """:func:`refine_plans` as a TensorDict module, to chain after ``MoMoPlanner``:
+
+    in_keys observation, goal [B, obs_dim], preference [B] or [B, 1], waypoints [B, n, obs_dim] →
+    out_keys waypoints [B, N, obs_dim] (N ≥ n, padded with each plan's last waypoint) and
+    waypoints_length [B] (the real waypoints of each plan).
+    """
+
+    def __init__(
+        self, demonstrations: Demonstrations, grid_map: Any, config: RefineConfig | None = None
+    ) -> None:
+        super().__init__()
+        self.demonstrations, self.grid_map = demonstrations, grid_map
+        self.config = config or RefineConfig()
+        self.config.validate()
+        self.in_keys = ["observation", "goal", "preference", "waypoints"]
+        self.out_keys = ["waypoints", "waypoints_length"]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        if tensordict.batch_dims != 1:
+            raise ValueError(f"PlanRepair needs one batch dim [B], got batch size {tensordict.batch_size}")
+        out = refine_plans(
+            tensordict.get("observation"),
+            tensordict.get("waypoints"),
+            tensordict.get("goal"),
+            tensordict.get("preference").reshape(-1),
+            self.demonstrations,
+            self.grid_map,
+            self.config,
+        )
+        # the longer plans do not fit the old [B, n] entry: replace it
+        tensordict.del_("waypoints")
+        tensordict.set("waypoints", out.waypoints)
+        tensordict.set("waypoints_length", out.lengths.to(out.waypoints.device))
+        return tensordict
