@@ -4,6 +4,9 @@
 # 0.975 @ 50k. 627 s wall for 50k frames on 2 CPU cores shared with other jobs (threads=1): noisy.
 #   python train_tracker.py --config configs/tracker/point.yaml env.map=four_obstacles seed=0 \
 #       out=runs/tracker/four_obstacles
+# Other maps, same recipe: contour 1.00 @ 50k (498 s), apartment 0.93 @ 50k (442 s). Apartment with
+# steps=100000: 0.89-0.93 from 40k to 100k frames (0.88 at 100k, 1014 s): more frames do not reach 95 %
+# there; the narrow doorways need something else (goal sampling, a larger network), not yet tried.
 env:
   kind: point
   map: four_obstacles
