@@ -350,8 +350,6 @@ def summarize_closed_loop(
     return out
 
 
-# -- plots ----------------------------------------------------------------------------------------------
-
 def refine_summary(refined: Any, n_queries: int, deltas: Sequence[float], wall_s: float) -> dict[str, Any]:
     """What plan repair did, per Δ: share of plans with a blocked leg before and after, waypoints added."""
     k = len(deltas)
@@ -367,6 +365,8 @@ def refine_summary(refined: Any, n_queries: int, deltas: Sequence[float], wall_s
         "wall_s": round(wall_s, 2),
     }
 
+
+# -- plots ----------------------------------------------------------------------------------------------
 
 def plot_executed(path: Any, grid_map: Any, rollouts: Rollouts, waypoints: torch.Tensor, goals: torch.Tensor,
                   n_queries: int, deltas: Sequence[float], queries: int = 4, max_deltas: int = 6,
