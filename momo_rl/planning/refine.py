@@ -135,10 +135,8 @@ def _passage(
     rows = torch.arange(int(i[best]), int(j[best]) + 1, device=xy.device)
     path = xy[rows]
     along = torch.cat([path.new_zeros(1), (path[1:] - path[:-1]).norm(dim=-1).cumsum(0)])
-    keep = torch.unique(
-        torch.searchsorted(along, torch.arange(0.0, float(along[-1]), cfg.spacing, device=xy.device))
-    )
-    keep = torch.unique(torch.cat([keep, keep.new_tensor([len(rows) - 1])]))
+    marks = torch.searchsorted(along, torch.arange(0.0, float(along[-1]), cfg.spacing, device=xy.device))
+    keep = torch.unique(torch.cat([marks, marks.new_tensor([len(rows) - 1])]))  # sorted, ends included
     return demos.observation[rows[keep]]
 
 
@@ -244,8 +242,6 @@ class PlanRepair(TensorDictModuleBase):
             self.grid_map,
             self.config,
         )
-        # the longer plans do not fit the old [B, n] entry: replace it
-        tensordict.del_("waypoints")
-        tensordict.set("waypoints", out.waypoints)
+        tensordict.set("waypoints", out.waypoints)  # replaces the [B, n] entry by the longer [B, N]
         tensordict.set("waypoints_length", out.lengths.to(out.waypoints.device))
         return tensordict
