@@ -136,13 +136,36 @@ def test_summary_ranks_and_success_per_delta():
                  contact_steps=torch.zeros(n), wall_s=0.0)
     s = summarize_closed_loop(r, q, deltas, n_boot=200)
     assert s["spearman_delta_cvar"] == pytest.approx(1.0)
-    assert s["spearman_delta_steps"] == pytest.approx(-1.0)
+    assert s["spearman_delta_steps_censored"] == pytest.approx(-1.0)
+    # no query reached the goal at every Δ: nothing to rank arrival times on
+    assert s["reached_all_queries"] == 0 and s["spearman_delta_steps"] is None
     assert s["success_by_delta"]["0"]["rate"] == 0.0 and s["success_by_delta"]["1"]["rate"] == 1.0
     assert s["min_success"] == 0.0
     lo, hi = s["realized_cvar"]["by_delta"]["0.5"]["mean_ci"]
     assert lo <= s["realized_cvar"]["by_delta"]["0.5"]["mean"] <= hi
     with pytest.raises(ValueError, match="queries"):
         summarize_closed_loop(r, q + 1, deltas)
+
+
+def test_steps_are_ranked_on_queries_that_arrive_at_every_delta():
+    # every arrival is faster at higher Δ, but one query fails at Δ = 1: counted as the 1000-step budget,
+    # that failure makes the censored mean rise at Δ = 1; the paired arrival times still fall with Δ
+    q, deltas = 4, [0.0, 0.5, 1.0]
+    k, n = len(deltas), 4 * 3
+    d = torch.tensor(deltas).repeat(q)
+    success = torch.ones(n, dtype=torch.bool)
+    success[k * 0 + 2] = False  # query 0 at Δ = 1
+    steps = torch.where(success, 300 - 100 * d, torch.tensor(1000.0)).long()
+    r = Rollouts(positions=torch.zeros(n, 2, 2), costs=torch.zeros(n, 1),
+                 contact=torch.zeros(n, 1, dtype=torch.bool),
+                 waypoint_index=torch.zeros(n, 1, dtype=torch.long), steps=steps, success=success,
+                 cvar=d, total_cost=d, contact_steps=torch.zeros(n), wall_s=0.0)
+    s = summarize_closed_loop(r, q, deltas, n_boot=100)
+    assert s["reached_all_queries"] == 3
+    assert s["spearman_delta_steps"] == pytest.approx(-1.0)
+    assert s["steps_to_goal_reached"]["by_delta"]["1"]["mean"] == pytest.approx(200.0)
+    assert s["spearman_delta_steps_censored"] == pytest.approx(0.5)  # 300, 250, 400: not monotone
+    assert s["min_success"] == pytest.approx(0.75)
 
 
 def test_tracker_for_another_env_is_refused(tmp_path):

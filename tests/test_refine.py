@@ -118,6 +118,18 @@ def test_leg_without_a_passage_is_left_alone(room):
     torch.testing.assert_close(out.waypoints, waypoints)
 
 
+def test_leg_with_only_a_farther_passage_is_repaired_at_a_wider_radius(room):
+    start, waypoints, goal = plans(1)
+    # starts and ends 0.8 m from the leg's ends: out of the 0.5 m radius, inside max_radius = 1 m
+    farther = polyline((-1.0, 0.8), (-1.0, 2.0), (1.0, 2.0), (1.0, 0.8))
+    d = demos((farther, 0.5))
+    out = refine_plans(start, waypoints, goal, torch.tensor([0.5]), d, room, RefineConfig(max_radius=0.0))
+    assert out.blocked_after.item() == 1 and out.inserted.item() == 0
+    out = refine_plans(start, waypoints, goal, torch.tensor([0.5]), d, room)
+    assert out.blocked_after.item() == 0
+    assert out.waypoints[0, :, 1].max() == pytest.approx(2.0, abs=0.06)
+
+
 def test_bad_inputs_are_refused(room):
     start, waypoints, goal = plans(1)
     d = demos((CLOSE, 0.9))
@@ -129,6 +141,8 @@ def test_bad_inputs_are_refused(room):
         Demonstrations(CLOSE[:3], torch.zeros(3), torch.tensor([0, 1, 0]))
     with pytest.raises(ValueError, match="clearance"):
         refine_plans(start, waypoints, goal, torch.tensor([0.5]), d, room, RefineConfig(clearance=-1.0))
+    with pytest.raises(ValueError, match="max_radius"):
+        refine_plans(start, waypoints, goal, torch.tensor([0.5]), d, room, RefineConfig(max_radius=-1.0))
 
 
 def test_plan_repair_chains_after_a_planner_in_a_tensordict_pipeline(room):

@@ -187,7 +187,8 @@ def test_reproduce_refuses_a_run_trained_with_another_recipe(tmp_path, monkeypat
 def test_closed_loop_report_reads_the_table_and_merges_envs(tmp_path) -> None:
     from momo_rl.evaluation.report import load_closed_loop_table, write_closed_loop_report
 
-    row = {"spearman_delta_cvar": 0.95, "min_success": 0.97, "spearman_delta_steps": -0.9, "extra": 1}
+    row = {"spearman_delta_cvar": 0.95, "min_success": 0.97, "spearman_delta_steps": -0.9,
+           "spearman_delta_steps_censored": -0.7, "extra": 1}
     metrics = {"closed_loop": {"table": {"momo": {"sac": row, "pd": row}}}}
     (tmp_path / "m.json").write_text(json.dumps(metrics))
     table = load_closed_loop_table(tmp_path / "m.json")
@@ -198,6 +199,7 @@ def test_closed_loop_report_reads_the_table_and_merges_envs(tmp_path) -> None:
     assert set(written) == {"four_obstacles", "contour"}
     assert written["contour"]["pd"]["min_success"] == 0.97
     assert "| Point Contour | sac | 0.95" in paths["closed_loop_markdown"].read_text()
+    assert written["contour"]["sac"]["spearman_delta_steps_censored"] == -0.7
     (tmp_path / "open.json").write_text(json.dumps({"methods": {}}))
     with pytest.raises(ReportError, match="--closed-loop"):
         load_closed_loop_table(tmp_path / "open.json")

@@ -15,7 +15,8 @@ quantity the dataset labels are made of), realised CVaR_α with the dataset's α
 (``momo_rl.data.cvar.cvar``), total cost, success, steps to goal (``max_steps`` when it failed: a
 censored value, read it together with success) and steps in contact with an obstacle.
 :func:`summarize_closed_loop` aggregates per Δ (means with bootstrap CIs over queries, success rates) and
-ranks: Spearman(Δ, mean realised CVaR) and Spearman(Δ, mean steps to goal).
+ranks: Spearman(Δ, mean realised CVaR) and Spearman(Δ, mean steps to goal over the queries that reached
+the goal at every Δ; the censored mean over all rollouts is reported beside it).
 :func:`evaluate` is the ``evaluate --closed-loop`` hook (the open-loop plans, repaired as above).
 """
 
@@ -306,7 +307,11 @@ def summarize_closed_loop(
 
     For each metric (realised CVaR, total cost, steps to goal, contact steps): mean per Δ with a 95 %
     bootstrap CI over queries, Spearman(Δ, mean curve) with its CI, median per-query Spearman; success
-    rate per Δ. Headline: ``spearman_delta_cvar``, ``spearman_delta_steps``, ``min_success``.
+    rate per Δ. ``steps_to_goal`` counts a failed rollout as ``max_steps`` (censored);
+    ``steps_to_goal_reached`` is the same over the ``reached_all_queries`` queries that reached the goal
+    at every Δ. Headline: ``spearman_delta_cvar``, ``min_success`` and ``spearman_delta_steps`` (on
+    ``steps_to_goal_reached``; None when fewer than two queries arrived at every Δ), with
+    ``spearman_delta_steps_censored`` beside it.
     """
     k = len(deltas)
     if rollouts.steps.numel() != n_queries * k:
@@ -316,13 +321,18 @@ def summarize_closed_loop(
         return x.detach().cpu().double().numpy().reshape(n_queries, k)
 
     out: dict[str, Any] = {"queries": n_queries, "deltas": [float(d) for d in deltas]}
-    for name, values in (
-        ("realized_cvar", rollouts.cvar),
-        ("total_cost", rollouts.total_cost),
-        ("steps_to_goal", rollouts.steps),
-        ("contact_steps", rollouts.contact_steps),
-    ):
-        s = summarize_costs(grid(values), deltas, n_boot=n_boot, seed=seed)
+    success = grid(rollouts.success.float())
+    reached_all = success.all(1).astype(bool)  # queries whose rollouts reached the goal at every Δ
+    metrics = [
+        ("realized_cvar", grid(rollouts.cvar)),
+        ("total_cost", grid(rollouts.total_cost)),
+        ("steps_to_goal", grid(rollouts.steps)),
+        ("contact_steps", grid(rollouts.contact_steps)),
+    ]
+    if reached_all.sum() >= 2:
+        metrics.append(("steps_to_goal_reached", grid(rollouts.steps)[reached_all]))
+    for name, values in metrics:
+        s = summarize_costs(values, deltas, n_boot=n_boot, seed=seed)
         out[name] = {
             "by_delta": {
                 key: {"mean": v["mean"], "mean_ci": v["mean_ci"], "median": v["median"]}
@@ -334,7 +344,6 @@ def summarize_closed_loop(
             "delta_change": s["delta_c"],
             "notes": s["notes"],
         }
-    success = grid(rollouts.success.float())
     rng = np.random.default_rng(seed)
     boot = success[rng.integers(0, n_queries, size=(n_boot, n_queries))].mean(1)  # [n_boot, K]
     lo, hi = np.quantile(boot, [0.025, 0.975], axis=0)
@@ -343,7 +352,13 @@ def summarize_closed_loop(
         for j, d in enumerate(deltas)
     }
     out["spearman_delta_cvar"] = out["realized_cvar"]["spearman"]
-    out["spearman_delta_steps"] = out["steps_to_goal"]["spearman"]
+    # "Higher Δ reaches the goal faster" compares time to arrival, so it is ranked on the queries that
+    # arrived at every Δ (paired, nothing censored). The mean over all rollouts counts a failure as the
+    # step budget, so it moves with max_steps and mixes success into speed; it is kept beside it.
+    out["reached_all_queries"] = int(reached_all.sum())
+    out["spearman_delta_steps"] = (out["steps_to_goal_reached"]["spearman"]
+                                   if "steps_to_goal_reached" in out else None)
+    out["spearman_delta_steps_censored"] = out["steps_to_goal"]["spearman"]
     out["min_success"] = float(success.mean(0).min())
     out["success"] = float(success.mean())
     out["contact_rate"] = float((rollouts.contact_steps > 0).float().mean())
@@ -415,7 +430,9 @@ def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title:
     fig, axes = plt.subplots(1, 3, figsize=(14.0, 3.8))
     for i, (name, s) in enumerate(summaries.items()):
         d = np.asarray(s["deltas"])
-        for ax, metric in zip(axes[:2], ("realized_cvar", "steps_to_goal")):
+        for ax, metric in zip(axes[:2], ("realized_cvar", "steps_to_goal_reached")):
+            if metric not in s:
+                continue
             rows = list(s[metric]["by_delta"].values())
             mean = np.array([r["mean"] for r in rows])
             lo, hi = np.array([r["mean_ci"] for r in rows]).T
@@ -423,7 +440,7 @@ def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title:
             ax.fill_between(d, lo, hi, color=f"C{i}", alpha=0.18, lw=0)
         rate = np.array([v["rate"] for v in s["success_by_delta"].values()])
         axes[2].plot(d, rate, "-o", ms=3, color=f"C{i}", label=name)
-    for ax, label in zip(axes, ("realised CVaR_α", "steps to goal (failures: budget)",
+    for ax, label in zip(axes, ("realised CVaR_α", "steps to goal (queries reached at every Δ)",
                                 "success rate")):
         ax.set_xlabel("preference Δ")
         ax.set_ylabel(label)
@@ -534,7 +551,8 @@ def evaluate(context: Any) -> dict[str, Any]:
             "trackers": sources,
             "plans": "the open-loop plans of each method's first checkpoint",
             "costs": "δ of the state reached at each step, up to arrival (or max_steps)",
-            "steps_to_goal": "max_steps for a failed rollout (censored)",
+            "steps_to_goal": "max_steps for a failed rollout (censored); steps_to_goal_reached and the "
+                             "headline spearman_delta_steps: the queries that reached the goal at every Δ",
             "refine": (dataclasses.asdict(RefineConfig(clearance=cfg.refine_clearance)) if cfg.refine
                        else None),
         },
@@ -575,7 +593,7 @@ def evaluate(context: Any) -> dict[str, Any]:
                               waypoints, goals, q, context.deltas, queries=getattr(args, "plot_queries", 4),
                               title=f"{method} plans, {tname} tracker, on {context.grid_map.name}")
     np.savez_compressed(context.out_dir / "closed_loop.npz", **arrays)
-    headline = ("spearman_delta_cvar", "min_success", "spearman_delta_steps")
+    headline = ("spearman_delta_cvar", "min_success", "spearman_delta_steps", "spearman_delta_steps_censored")
     report["table"] = {m: {t: {key: s[key] for key in headline} for t, s in per.items()}
                        for m, per in report["methods"].items()}
     curves = {f"{m}/{t}": s for m, per in report["methods"].items() for t, s in per.items()}
@@ -655,6 +673,7 @@ def _bench(argv: Sequence[str] | None = None) -> None:
                     "steps_run": r.costs.shape[1],
                     "spearman_delta_cvar": s["spearman_delta_cvar"],
                     "spearman_delta_steps": s["spearman_delta_steps"],
+                    "spearman_delta_steps_censored": s["spearman_delta_steps_censored"],
                     "min_success": s["min_success"],
                     "cvar_by_delta": [round(v["mean"], 3) for v in s["realized_cvar"]["by_delta"].values()],
                     "steps_by_delta": [round(v["mean"], 1) for v in s["steps_to_goal"]["by_delta"].values()],

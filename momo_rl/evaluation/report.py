@@ -204,12 +204,13 @@ def write_report(
     return paths
 
 
-CLOSED_LOOP_COLUMNS = ("spearman_delta_cvar", "min_success", "spearman_delta_steps")
+CLOSED_LOOP_COLUMNS = ("spearman_delta_cvar", "min_success", "spearman_delta_steps",
+                       "spearman_delta_steps_censored")
 
 
 def load_closed_loop_table(path: str | Path, method: str = "momo") -> dict[str, dict[str, Any]]:
-    """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps}}`` of ``method``'s plans, read
-    from an ``evaluate --closed-loop`` metrics.json."""
+    """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps, spearman_delta_steps_censored}}``
+    of ``method``'s plans, read from an ``evaluate --closed-loop`` metrics.json."""
     metrics = _read_json(Path(path))
     table = ((metrics.get("closed_loop") or {}).get("table") or {}).get(method)
     if not isinstance(table, Mapping):
@@ -229,10 +230,12 @@ def write_closed_loop_report(out_dir: str | Path, tables: Mapping[str, Mapping[s
     lines = ["# Point closed loop: MoMo plans executed by a tracker", "",
              "Spearman(Δ, realized CVaR_0.9) should be positive (higher Δ, more risk), success high at "
              "every Δ, Spearman(Δ, steps to goal) negative (higher Δ, shorter routes). Issue bars on four "
-             "obstacles: "
-             "≥ 0.9, ≥ 90 %, ≤ −0.8.", "",
-             "| env | tracker | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) |",
-             "|---|---|---:|---:|---:|"]
+             "obstacles: ≥ 0.9, ≥ 90 %, ≤ −0.8. Steps are ranked on the queries that reached the goal at "
+             "every Δ; the last column ranks the mean over all rollouts, a failure counted as the step "
+             "budget.", "",
+             "| env | tracker | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
+             "Spearman(Δ, steps), censored |",
+             "|---|---|---:|---:|---:|---:|"]
     for env, trackers in merged.items():
         for tracker, row in trackers.items():
             cells = " | ".join(_fmt(row.get(c)) for c in CLOSED_LOOP_COLUMNS)

@@ -7,7 +7,10 @@ rollout's step budget runs out. :func:`refine_plans` checks every leg (start →
 against the map, and replaces a leg a → b whose straight segment comes closer than ``clearance`` to an
 obstacle by the shortest *demonstrated* passage: a stretch τ[i..j] of one held-out trajectory that starts
 within ``radius`` of a and ends within ``radius`` of b, among the passages whose trajectory Δ is within
-``delta_tolerance`` of the best match to the plan's Δ, kept every ``spacing`` metres. (Matching Δ first
+``delta_tolerance`` of the best match to the plan's Δ, kept every ``spacing`` metres. A leg with no such
+passage is tried again with twice the radius, up to ``max_radius`` (on the four-obstacle map, legs
+jumping a 2 m block often have demonstrations going round it only a little farther than 0.5 m from their
+ends); the connecting legs this leaves are checked, and repaired, in the next round. (Matching Δ first
 matters: on the four-obstacle map no passage within ±0.15 of Δ exists for about half the blocked legs of
 plans at Δ ≤ 0.2; taking the shortest of all passages there executed cautious plans along risky ones.)
 Held-out trajectories are collision-free, and the passage is chosen at the plan's preference, so the
@@ -42,9 +45,12 @@ class RefineConfig:
     # (0.1 = the Point agent's radius: the ball passes without touching)
     clearance: float = 0.1
     radius: float = 0.5  # metres: a passage starts and ends this close to the leg's two ends
+    # a leg with no passage that close is tried again at twice the radius, up to this (0 = never); the
+    # shorter connecting legs this leaves (a → τ[i], τ[j] → b) are checked in the next round
+    max_radius: float = 1.0
     delta_tolerance: float = 0.15  # passages with |Δ_τ − Δ| at most this above the best-matching one
     spacing: float = 0.5  # metres of path between the passage states kept as waypoints
-    rounds: int = 2  # legs still blocked after a round (e.g. a → τ[i]) are tried again, this many times
+    rounds: int = 3  # legs still blocked after a round (e.g. a → τ[i]) are tried again, this many times
     goal_dims: tuple[int, int] = (0, 1)  # observation dims that are the map position
 
     def validate(self) -> None:
@@ -52,6 +58,8 @@ class RefineConfig:
             raise ValueError(f"clearance must be >= 0 metres, got {self.clearance}")
         if not (self.radius > 0 and self.spacing > 0):
             raise ValueError(f"radius and spacing must be > 0 metres, got {self.radius}, {self.spacing}")
+        if not self.max_radius >= 0:
+            raise ValueError(f"max_radius must be >= 0 metres (0: no wider retry), got {self.max_radius}")
         if not 0 <= self.delta_tolerance <= 1:
             raise ValueError(f"delta_tolerance must be in [0, 1], got {self.delta_tolerance}")
         if self.rounds < 0:
@@ -113,11 +121,12 @@ def _blocked(plans: list[Tensor], grid_map: Any, cfg: RefineConfig) -> list[Tens
 
 
 def _passage(
-    demos: Demonstrations, xy: Tensor, a: Tensor, b: Tensor, delta: float, cfg: RefineConfig
+    demos: Demonstrations, xy: Tensor, a: Tensor, b: Tensor, delta: float, cfg: RefineConfig, radius: float
 ) -> Tensor | None:
-    """The kept states [k, obs_dim] of the shortest passage τ[i..j] from near a to near b, or None."""
-    near_a = ((xy - a).norm(dim=-1) <= cfg.radius).nonzero().flatten()  # sorted rows
-    near_b = ((xy - b).norm(dim=-1) <= cfg.radius).nonzero().flatten()
+    """The kept states [k, obs_dim] of the shortest passage τ[i..j] from within ``radius`` of a to within
+    ``radius`` of b, or None."""
+    near_a = ((xy - a).norm(dim=-1) <= radius).nonzero().flatten()  # sorted rows
+    near_b = ((xy - b).norm(dim=-1) <= radius).nonzero().flatten()
     if near_a.numel() == 0 or near_b.numel() == 0:
         return None
     # for each row j near b, the last row i < j near a; a passage when both lie on one trajectory
@@ -188,7 +197,11 @@ def refine_plans(
                 a, b = plans[k][leg], plans[k][leg + 1]
                 key = (k, *a[dims].tolist(), *b[dims].tolist())
                 if bad[leg] and key not in tried:
-                    extra = _passage(demonstrations, xy, a[dims], b[dims], float(preference[k]), cfg)
+                    extra, radius = None, cfg.radius
+                    while extra is None and radius <= max(cfg.radius, cfg.max_radius) + 1e-9:
+                        extra = _passage(demonstrations, xy, a[dims], b[dims], float(preference[k]), cfg,
+                                         radius)
+                        radius *= 2
                     if extra is None:
                         tried.add(key)
                     else:
