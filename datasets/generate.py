@@ -8,6 +8,10 @@ Grid Q-iteration per risk weight w_Δ, a stochastic PD controller tracking the c
 fitted on the training split, a stratified held-out split, memmap storage, hashes, written atomically.
 Any bad input (unknown map, α outside (0, 1), an existing ``out`` without ``overwrite=true``) fails before
 anything is written.
+
+``scaler_from=PATH`` (a ``train_repr.py`` checkpoint or a dataset folder) labels Δ with that fitted scaler
+instead of fitting one here: a new support or query set for a trained model then means by Δ what the
+model was trained on (the demo does this for the shipped checkpoint).
 """
 
 from __future__ import annotations
@@ -23,7 +27,9 @@ import torch
 from tqdm import tqdm
 
 from momo_rl.config import parse_config, to_dict
-from momo_rl.data.dataset import write_dataset
+from momo_rl.checkpoint import CheckpointError, load_checkpoint
+from momo_rl.data.dataset import load_dataset, write_dataset
+from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS
 from momo_rl.envs.maps import load_map, map_path
 from momo_rl.io import ExistsError
@@ -40,6 +46,7 @@ class GenerateConfig:
     alpha: float = 0.9  # CVaR level
     scaler: str = "quantile"  # Δ scaler: "quantile" | "minmax" | "clipped" (see momo_rl/data/scaler.py)
     held_fraction: float = 0.1  # held-out trajectories per risk level (the planner's decoding support)
+    scaler_from: str | None = None  # a checkpoint or dataset whose fitted Δ scaler labels this dataset
     collect: CollectConfig = field(default_factory=CollectConfig)
 
     def validate(self) -> None:
@@ -50,6 +57,28 @@ class GenerateConfig:
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         self.collect.validate()
+
+
+def fitted_scaler(source: str, alpha: float) -> DeltaScaler:
+    """The fitted Δ scaler of a train_repr checkpoint (a file) or of a dataset (a folder)."""
+    path = Path(source)
+    if not path.exists():
+        raise FileNotFoundError(f"scaler_from={source}: no such checkpoint or dataset")
+    if path.is_dir():
+        meta = load_dataset(path, "train", verify=False).meta
+        state, source_alpha = meta.get("scaler"), meta.get("alpha")
+    else:
+        try:
+            ckpt = load_checkpoint(path)
+        except CheckpointError as e:
+            raise ValueError(f"scaler_from={source}: {e}") from None
+        state, source_alpha = ckpt.scaler, None  # a checkpoint carries the scaler, not α
+    if not state:
+        raise ValueError(f"scaler_from={source} holds no fitted Δ scaler")
+    if source_alpha is not None and abs(float(source_alpha) - alpha) > 1e-12:
+        raise ValueError(f"scaler_from={source} was fitted on CVaR at alpha={source_alpha}, this dataset uses "
+                         f"alpha={alpha}: the raw values it maps are not comparable")
+    return DeltaScaler.from_state_dict(state)
 
 
 def env_id_of(map_name: str) -> str | None:
@@ -63,6 +92,7 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     if out.exists() and not cfg.overwrite:
         raise ExistsError(f"{out} already exists; pass overwrite=true to replace it")
     grid_map = load_map(cfg.map)  # fails early on an unknown or malformed map
+    scaler = fitted_scaler(cfg.scaler_from, cfg.alpha) if cfg.scaler_from else cfg.scaler
     torch.set_num_threads(1)  # the collector is numpy/MuJoCo; keep torch from competing for the cores
 
     t0 = time.perf_counter()
@@ -108,7 +138,7 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
         transitions,
         risk_level,
         alpha=cfg.alpha,
-        scaler=cfg.scaler,
+        scaler=scaler,
         held_fraction=cfg.held_fraction,
         seed=cfg.seed,
         metadata=metadata,

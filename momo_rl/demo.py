@@ -188,6 +188,17 @@ def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | N
     return path, f"using the pretrained representation {path} (step {ckpt.step})"
 
 
+def pretrained_scaler(pretrained: Path) -> Path | None:
+    """The shipped MoMo checkpoint when it carries a fitted Δ scaler (the demo's dataset is labelled by it)."""
+    from momo_rl.checkpoint import CheckpointError, load_checkpoint
+
+    path = pretrained / "momo.pt"
+    try:
+        return path if path.exists() and load_checkpoint(path).scaler else None
+    except CheckpointError:
+        return None  # pretrained_representation says why it is not used
+
+
 def pretrained_tracker(pretrained: Path) -> tuple[Path | None, str]:
     """``(checkpoint, why)``: the shipped tracker when it is a readable tracker for this demo's map."""
     from momo_rl.checkpoint import CheckpointError, load_checkpoint
@@ -302,15 +313,21 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     def lap(name: str, since: float) -> None:
         timings[name] = round(time.perf_counter() - since, 1)
 
-    # -- 1. dataset (the support and queries; a shipped representation was trained on the full one)
+    # -- 1. dataset (the support and queries; a shipped representation was trained on the full one, so
+    # the small dataset is labelled with that checkpoint's Δ scaler: Δ then means what the model learnt)
     t = time.perf_counter()
-    note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(recipe.dataset)} → {out / 'data'}")
-    dataset = make_dataset(out / "data", DATASET_CONFIG, recipe.dataset, progress)
+    scaler_from = None if retrain else pretrained_scaler(pretrained)
+    dataset_overrides = [*recipe.dataset, *([f"scaler_from={scaler_from}"] if scaler_from else [])]
+    note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(dataset_overrides)} → {out / 'data'}")
+    dataset = make_dataset(out / "data", DATASET_CONFIG, dataset_overrides, progress)
     lap("dataset_s", t)
 
     # -- 2. representation
     t = time.perf_counter()
     momo, why = (None, "--retrain") if retrain else pretrained_representation(dataset, pretrained)
+    if momo is None and scaler_from is not None:  # trained here: its own dataset's scale, not the shipped one
+        note(f"dataset: relabelling with its own Δ scaler ({why})")
+        dataset = make_dataset(out / "data", DATASET_CONFIG, [*recipe.dataset, "overwrite=true"], progress)
     if momo is None:
         note(f"representation: training a small MoMo ({why}): {' '.join(recipe.representation)}")
         momo = train_representation(dataset, out / "repr" / "momo", recipe.representation, progress)

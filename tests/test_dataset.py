@@ -73,6 +73,16 @@ def test_metadata(written):
     json.dumps(meta)
 
 
+def test_a_fitted_scaler_labels_on_its_own_scale(source, written, tmp_path):
+    transitions, risk = source
+    other = DeltaScaler("minmax").fit(torch.tensor([0.0, 100.0]))  # fitted elsewhere: kept as it is
+    path = write_dataset(tmp_path / "rescaled", transitions, risk, scaler=other)
+    ds = load_dataset(path)
+    assert ds.meta["scaler"] == other.state_dict()
+    torch.testing.assert_close(ds.traj["delta"].clone(), (ds.traj["cvar"] / 100.0).clamp(0, 1))
+    assert ds.traj["delta"].max() < 1.0  # not refitted to this data's own range
+
+
 def test_split_is_seeded_and_hash_tracks_content(source, tmp_path):
     transitions, risk = source
     a = load_dataset(write_dataset(tmp_path / "a", transitions, risk, seed=3))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from momo_rl.checkpoint import save_checkpoint
+from momo_rl.checkpoint import load_checkpoint, save_checkpoint
 from momo_rl.config import load_config
 from momo_rl.data.dataset import write_dataset
 from momo_rl.data.synthetic import random_walk_transitions
@@ -94,6 +94,10 @@ def check_pretrained_checkpoints_only_on_their_own_map(demo: dict, tmp_path: Pat
     if closed_loop_available():
         assert summary["tracker"] == str(shipped / "tracker.pt")
     assert summary["open_loop"] == demo["summary"]["open_loop"]  # same checkpoint, data and queries
+    # the shipped checkpoint's Δ scaler labelled the new dataset
+    meta = json.loads((tmp_path / "again" / "data" / "meta.json").read_text())
+    assert meta["generator"]["scaler_from"] == str(shipped / "momo.pt")
+    assert meta["scaler"] == load_checkpoint(shipped / "momo.pt").scaler
 
     td, risk = random_walk_transitions(30, seed=1)
     other = write_dataset(tmp_path / "other", td, risk, held_fraction=0.2)

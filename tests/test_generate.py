@@ -122,3 +122,27 @@ def test_plot_writes_a_png(datasets, tmp_path, capsys) -> None:
     assert np.isfinite([r["mean_cost"] for r in summary["levels"]]).all()
     assert plot_mod.main(["--help"]) == 0  # help, not "no dataset directory at --help"
     assert "usage: datasets/plot.py DATASET_DIR" in capsys.readouterr().out
+
+
+def test_scaler_from_a_checkpoint_or_dataset_labels_on_its_scale(tmp_path, datasets) -> None:
+    from momo_rl.checkpoint import save_checkpoint
+
+    source = datasets["four_obstacles"]
+    fitted = json.loads((source / "meta.json").read_text())["scaler"]
+    ckpt = tmp_path / "momo.pt"
+    save_checkpoint(ckpt, kind="representation", step=1, config={}, state={}, scaler=fitted)
+    for origin in (ckpt, source):
+        out = _tiny("four_obstacles", tmp_path / f"from_{origin.name}", seed=3, scaler_from=origin)
+        meta = json.loads((out / "meta.json").read_text())
+        assert meta["scaler"] == fitted and meta["generator"]["scaler_from"] == str(origin)
+    own = _tiny("four_obstacles", tmp_path / "own", seed=3)  # same data, its own fit: other labels
+    assert json.loads((own / "meta.json").read_text())["scaler"] != fitted
+    save_checkpoint(tmp_path / "bare.pt", kind="tracker", step=1, config={}, state={})
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    for bad, message in ((tmp_path / "nothing.pt", "no such checkpoint"), (tmp_path / "bare.pt", "no fitted"),
+                         (tmp_path / "junk.pt", "junk.pt")):
+        with pytest.raises((ValueError, FileNotFoundError), match=message):
+            _tiny("four_obstacles", tmp_path / "bad", scaler_from=bad)
+        assert not (tmp_path / "bad").exists()
+    with pytest.raises(ValueError, match="alpha"):
+        _tiny("four_obstacles", tmp_path / "bad", scaler_from=source, alpha=0.8)

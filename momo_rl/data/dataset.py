@@ -194,7 +194,9 @@ def write_dataset(
             sorted and contiguous 0..E-1); extra keys are kept.
         risk_level: [E] the risk weight (or level) each trajectory was collected with.
         alpha: CVaR level.
-        scaler: a Δ scaler kind (``"quantile"``, ``"minmax"``, ``"clipped"``) or an unfitted ``DeltaScaler``.
+        scaler: a Δ scaler kind (``"quantile"``, ``"minmax"``, ``"clipped"``) or a ``DeltaScaler``: an
+            unfitted one is fitted on this training split; a fitted one is used as it is, so the labels are
+            on another dataset's scale (e.g. the one a checkpoint was trained on, for a new support set).
         held_fraction: fraction of each risk level's trajectories held out (the decoding support D_held).
         seed: seed of the train/held split.
         metadata: JSON-serialisable facts (env, map, seeds, risk weights, ...), merged into meta.json.
@@ -229,7 +231,8 @@ def write_dataset(
 
     cvar = segment_cvar(transitions[COST].reshape(-1), lengths, alpha).to(torch.float32)
     held = _split_trajectories(risk_level, float(held_fraction), seed)
-    scaler.fit(cvar[~held])
+    if not scaler.fitted:
+        scaler.fit(cvar[~held])
     delta = scaler.transform(cvar).to(torch.float32)
 
     path = Path(path)
