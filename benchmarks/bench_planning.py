@@ -10,7 +10,7 @@ Setup (issue 4): a randomly initialised MoMo representation with the paper's arc
 n = 12 waypoints.
 
 * cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, A_Δ and its solve, plan,
-  decode (median over several fresh Δ); ``cold_encode_support_ms`` is ψ_Δ(support) alone.
+  decode (median over 21 fresh Δ); ``cold_encode_support_ms`` is ψ_Δ(support) and its search index alone.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
@@ -106,11 +106,14 @@ def main() -> None:
     starts, goals = obs[queries[0]], obs[queries[1]]
 
     # cold: a fresh planner cache for every measurement, each at a Δ never queried before
-    fresh = iter(np.linspace(0.01, 0.99, 64).tolist())
+    fresh = iter(np.linspace(0.01, 0.99, 97).tolist())
     planner.plan(start, goal, next(fresh))  # first-call overheads (allocator, lazy init) are not "cold cache"
-    cold = statistics.median(timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(7))
-    with torch.no_grad():  # the share of "cold" that is the representation's own forward pass
-        encode = median_ms(lambda: rep.encode(obs, torch.tensor(0.5, device=device)), device, 3, warmup=1)
+    # many fresh Δ: one cold query is ~30 ms and this VM's timings jump by ±30 % from minute to minute
+    cold = statistics.median(timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(21))
+    # the share of "cold" that is ψ_Δ of the support (in the planner's chunks) and its index
+    encode = statistics.median(
+        timed(lambda: planner.planner.support_index(next(fresh)), device) for _ in range(21)
+    )
     warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
     batch = median_ms(lambda: planner.plan(starts, goals, 0.5), device, max(5, args.repeats // 5))
     batch_cold = statistics.median(

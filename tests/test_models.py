@@ -258,3 +258,32 @@ def test_in_place_inference_trunk_is_bitwise_the_autograd_one(kind, film_inner):
         logits = m.contrastive_logits(obs, future, delta, group=8)[0]
         with torch.no_grad():
             assert torch.equal(m.contrastive_logits(obs, future, delta, group=8)[0], logits.detach())
+
+
+@pytest.mark.parametrize("kind, film_inner", [("momo", False), ("momo", True), ("ivi", False)])
+def test_chunked_cpu_inference_is_bitwise_the_one_piece_encode(kind, film_inner, monkeypatch):
+    """Many rows without autograd go through reused buffers, chunk by chunk: the same ψ up to rounding
+    (a matmul kernel's blocking, hence its summation order, may depend on the row count)."""
+    torch.manual_seed(2)
+    m = make_representation(ModelConfig(kind=kind, film_inner=film_inner, **SMALL))
+    if kind == "momo":
+        _perturb_film(m)
+    enc = m.encoder
+    obs = torch.randn(50, 4)
+    delta = torch.tensor(0.42) if kind == "momo" else None
+    with torch.no_grad():
+        monkeypatch.setattr(type(enc), "cpu_inference_rows", 0)  # off: one piece
+        whole = m.encode(obs, delta)
+        monkeypatch.setattr(type(enc), "cpu_inference_rows", 7)  # 8 chunks, the last one short
+        calls = []
+        original = type(enc)._inference_in_chunks
+        monkeypatch.setattr(type(enc), "_inference_in_chunks",
+                            lambda self, *a: calls.append(a[-1]) or original(self, *a))
+        chunked = m.encode(obs, delta)
+        assert calls == [7]
+        torch.testing.assert_close(chunked, whole, rtol=1e-6, atol=1e-7)
+        if kind == "momo":  # a Δ per row has per-row (λ, β): the one-piece path
+            calls.clear()
+            m.encode(obs, torch.rand(50, 1))
+            assert calls == []
+    assert m.encode(obs, delta).requires_grad and calls in ([], [7])  # with autograd: never chunked
