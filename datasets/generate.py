@@ -26,8 +26,8 @@ from pathlib import Path
 import torch
 from tqdm import tqdm
 
-from momo_rl.config import parse_config, to_dict
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
+from momo_rl.config import parse_config, to_dict
 from momo_rl.data.dataset import load_dataset, write_dataset
 from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS
@@ -76,8 +76,8 @@ def fitted_scaler(source: str, alpha: float) -> DeltaScaler:
     if not state:
         raise ValueError(f"scaler_from={source} holds no fitted Δ scaler")
     if source_alpha is not None and abs(float(source_alpha) - alpha) > 1e-12:
-        raise ValueError(f"scaler_from={source} was fitted on CVaR at alpha={source_alpha}, this dataset uses "
-                         f"alpha={alpha}: the raw values it maps are not comparable")
+        raise ValueError(f"scaler_from={source} was fitted on CVaR at alpha={source_alpha}, this dataset "
+                         f"uses alpha={alpha}: the raw values it maps are not comparable")
     return DeltaScaler.from_state_dict(state)
 
 

@@ -189,7 +189,7 @@ def pretrained_representation(dataset: Path, pretrained: Path) -> tuple[Path | N
 
 
 def pretrained_scaler(pretrained: Path) -> Path | None:
-    """The shipped MoMo checkpoint when it carries a fitted Δ scaler (the demo's dataset is labelled by it)."""
+    """The shipped MoMo checkpoint when it carries a fitted Δ scaler (it labels the demo's dataset)."""
     from momo_rl.checkpoint import CheckpointError, load_checkpoint
 
     path = pretrained / "momo.pt"
