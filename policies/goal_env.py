@@ -32,7 +32,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-from momo_rl.envs.costs import obstacle_distance, risk_cost
+from momo_rl.envs.costs import obstacle_distance, risk_cost, segment_clearance
 from momo_rl.envs.maps import GridMap, load_map
 from momo_rl.envs.point import AGENT_RADIUS, agent_contacts, point_model
 from policies.grid_planner import build_graph
@@ -60,6 +60,9 @@ class GoalEnvConfig:
     success_radius: float = 0.15  # metres
     max_steps: int = 100  # episode length (truncation)
     chain_goals: bool = True  # on success draw the next goal from where the agent is (moving starts)
+    # training only: this share of the sampled goals is drawn among those a wall hides from the start
+    # cell's centre (the hard ones in a floor plan with doorways); 0 = uniform. Evaluation is uniform.
+    hidden_goal_fraction: float = 0.0
 
     def validate(self) -> None:
         if self.kind != "point":
@@ -70,6 +73,8 @@ class GoalEnvConfig:
             raise ValueError(f"env.success_radius must be > 0, got {self.success_radius}")
         if self.max_steps < 1:
             raise ValueError(f"env.max_steps must be >= 1, got {self.max_steps}")
+        if not 0.0 <= self.hidden_goal_fraction <= 1.0:
+            raise ValueError(f"env.hidden_goal_fraction must be in [0, 1], got {self.hidden_goal_fraction}")
         if not self.goal_index or len(set(self.goal_index)) != len(self.goal_index):
             raise ValueError(f"env.goal_index must be distinct observation dims, got {self.goal_index}")
 
@@ -128,9 +133,13 @@ class GridGoalSampler:
     Moves are the grid planner's (8-connected, no corner cutting: ``policies.grid_planner.build_graph``).
 
     Positions are jittered inside their cell so the ball (radius 0.1) never overlaps a wall.
+    ``hidden_fraction`` of the goals (when a start cell has any) are drawn among the candidates whose
+    centre a wall hides from the start cell's centre (the straight segment passes closer than the agent's
+    radius to an obstacle): the goals a tracker must go round a corner to reach.
     """
 
-    def __init__(self, grid_map: GridMap, min_cells: int, max_cells: int) -> None:
+    def __init__(self, grid_map: GridMap, min_cells: int, max_cells: int,
+                 hidden_fraction: float = 0.0) -> None:
         self.grid_map = grid_map
         graph = build_graph(grid_map)
         self.cells, self.cell_index = graph.cells, graph.index  # [F, 2], [H, W]
@@ -139,6 +148,16 @@ class GridGoalSampler:
         if not any(len(c) for c in self.candidates):
             raise ValueError(f"map {grid_map.name!r} has no free cells {min_cells}..{max_cells} steps apart")
         self.half = max(grid_map.cell_size / 2 - AGENT_RADIUS, 0.0)
+        self.hidden_fraction = float(hidden_fraction)
+        self.hidden = self._hidden_candidates() if self.hidden_fraction > 0 else None
+
+    def _hidden_candidates(self) -> list[np.ndarray]:
+        centers = self.grid_map.cell_centers()[self.cells[:, 0], self.cells[:, 1]]  # [F, 2]
+        src = np.concatenate([np.full(len(c), i) for i, c in enumerate(self.candidates)]).astype(np.int64)
+        dst = np.concatenate(self.candidates).astype(np.int64)
+        clear = segment_clearance(torch.as_tensor(centers[src]), torch.as_tensor(centers[dst]), self.grid_map)
+        blocked = (clear < AGENT_RADIUS).numpy()
+        return [dst[(src == i) & blocked] for i in range(len(self.candidates))]
 
     def _place(self, cell_ids: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         rc = self.cells[cell_ids]
@@ -154,9 +173,14 @@ class GridGoalSampler:
         rc = np.clip(self.grid_map.xy_to_cell(starts), 0, np.array(self.grid_map.shape) - 1)
         ids = self.cell_index[rc[:, 0], rc[:, 1]]
         goal_ids = ids.copy()
+        # uniform draws take the same random numbers as without hidden goals (seeded runs stay the same)
+        hide = rng.random(len(ids)) < self.hidden_fraction if self.hidden is not None else None
         for k, i in enumerate(ids):
             if i >= 0 and len(self.candidates[i]):
-                goal_ids[k] = self.candidates[i][rng.integers(len(self.candidates[i]))]
+                pool = self.candidates[i]
+                if hide is not None and hide[k] and len(self.hidden[i]):
+                    pool = self.hidden[i]
+                goal_ids[k] = pool[rng.integers(len(pool))]
         goal_ids[goal_ids < 0] = 0
         return self._place(goal_ids, rng)
 
@@ -319,7 +343,8 @@ def make_goal_env(
     """
     cfg.validate()
     grid_map = grid_map if grid_map is not None else load_map(cfg.map)
-    sampler = GridGoalSampler(grid_map, cfg.min_cells, cfg.max_cells) if sample_goals else None
+    sampler = (GridGoalSampler(grid_map, cfg.min_cells, cfg.max_cells, cfg.hidden_goal_fraction)
+               if sample_goals else None)
     return GoalReachingEnv(
         PointSimulator(grid_map, num_envs),
         goal_index=cfg.goal_index,
@@ -342,11 +367,13 @@ def evaluate_goal_reaching(
 ) -> dict[str, float]:
     """Success rate of a tracker on ``episodes`` random goals (the same goals for the same ``seed``).
 
-    All episodes run at once for ``cfg.max_steps`` steps, goals fixed (no chaining). ``success``: the
+    All episodes run at once for ``cfg.max_steps`` steps, goals fixed (no chaining) and uniform over
+    ``min_cells``..``max_cells`` (``hidden_goal_fraction`` is a training device, not scored). ``success``: the
     agent came within ``cfg.success_radius`` of its goal; ``steps``: mean first step it did so (failures
     count ``max_steps``); ``final_distance``: mean distance to the goal at the end.
     """
-    env = make_goal_env(dataclasses.replace(cfg, chain_goals=False), episodes, seed=seed, device=device)
+    fixed = dataclasses.replace(cfg, chain_goals=False, hidden_goal_fraction=0.0)  # uniform goals
+    env = make_goal_env(fixed, episodes, seed=seed, device=device)
     with torch.no_grad():
         rollout = env.rollout(cfg.max_steps, policy, break_when_any_done=False)
     reached = rollout.get(("next", "reached")).squeeze(-1)  # [episodes, T]

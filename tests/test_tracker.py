@@ -14,6 +14,7 @@ from torchrl.envs.utils import check_env_specs
 
 from momo_rl.checkpoint import CheckpointError, list_checkpoints, load_checkpoint
 from momo_rl.config import ConfigError
+from momo_rl.envs.maps import load_map
 from momo_rl.io import ExistsError
 from policies.goal_env import GoalEnvConfig, evaluate_goal_reaching, make_goal_env
 from policies.sac import DeterministicPolicy, SACAgent, SACConfig, load_tracker, make_her_buffer
@@ -56,6 +57,38 @@ def test_goals_are_a_few_moves_away():
     cell = 0.5
     assert (gap > 0.5 * cell).all() and (gap < 3 * 1.5 * cell).all()
     assert env.sampler.grid_map.is_free(td["goal"].numpy()).all()
+
+
+def test_hidden_goals_are_behind_a_wall_and_evaluation_stays_uniform(monkeypatch):
+    import numpy as np
+
+    from momo_rl.envs.costs import segment_clearance
+    from policies import goal_env as goal_env_module
+
+    def line_of_sight(sampler, starts, goals):
+        centre = sampler.grid_map.cell_centers()
+        a = centre[tuple(sampler.grid_map.xy_to_cell(starts).T)]
+        b = centre[tuple(sampler.grid_map.xy_to_cell(goals).T)]
+        return segment_clearance(torch.as_tensor(a), torch.as_tensor(b), sampler.grid_map).numpy() >= 0.1
+
+    uniform = goal_env_module.GridGoalSampler(load_map("apartment"), 1, 5)
+    hidden = goal_env_module.GridGoalSampler(load_map("apartment"), 1, 5, hidden_fraction=1.0)
+    starts = uniform.starts(400, np.random.default_rng(0))
+    seen_uniform = line_of_sight(uniform, starts, uniform.goals(starts, np.random.default_rng(1)))
+    seen_hidden = line_of_sight(hidden, starts, hidden.goals(starts, np.random.default_rng(1)))
+    assert 0.5 < seen_uniform.mean() < 0.9  # a floor plan: some goals round a corner
+    has_hidden = np.array([len(hidden.hidden[i]) > 0 for i in
+                           hidden.cell_index[tuple(hidden.grid_map.xy_to_cell(starts).T)]])
+    assert not seen_hidden[has_hidden].any()  # every start that has a hidden goal got one
+    with pytest.raises(ValueError, match="hidden_goal_fraction"):
+        GoalEnvConfig(hidden_goal_fraction=1.5).validate()
+    made = []
+    real = goal_env_module.make_goal_env
+    monkeypatch.setattr(goal_env_module, "make_goal_env",
+                        lambda cfg, *a, **k: made.append(cfg) or real(cfg, *a, **k))
+    evaluate_goal_reaching(lambda td: td.set("action", torch.zeros(td.batch_size[0], 2)),
+                           GoalEnvConfig(map="apartment", max_steps=2, hidden_goal_fraction=0.7), 4)
+    assert made[0].hidden_goal_fraction == 0.0 and not made[0].chain_goals
 
 
 def test_her_relabels_with_future_achieved_goals():
