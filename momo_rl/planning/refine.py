@@ -45,7 +45,7 @@ class RefineConfig:
     # (0.1 = the Point agent's radius: the ball passes without touching)
     clearance: float = 0.1
     radius: float = 0.5  # metres: a passage starts and ends this close to the leg's two ends
-    # a leg with no passage that close is tried again at twice the radius, up to this (0 = never); the
+    # a leg with no passage that close is tried again at twice the radius, up to this (≤ radius: never); the
     # shorter connecting legs this leaves (a → τ[i], τ[j] → b) are checked in the next round
     max_radius: float = 1.0
     delta_tolerance: float = 0.15  # passages with |Δ_τ − Δ| at most this above the best-matching one
@@ -197,11 +197,13 @@ def refine_plans(
                 a, b = plans[k][leg], plans[k][leg + 1]
                 key = (k, *a[dims].tolist(), *b[dims].tolist())
                 if bad[leg] and key not in tried:
-                    extra, radius = None, cfg.radius
-                    while extra is None and radius <= max(cfg.radius, cfg.max_radius) + 1e-9:
+                    radius = cfg.radius
+                    while True:  # radius, 2 × radius, ... up to max_radius
                         extra = _passage(demonstrations, xy, a[dims], b[dims], float(preference[k]), cfg,
                                          radius)
-                        radius *= 2
+                        if extra is not None or radius >= cfg.max_radius:
+                            break
+                        radius = min(2 * radius, cfg.max_radius)
                     if extra is None:
                         tried.add(key)
                     else:
