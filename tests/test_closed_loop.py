@@ -230,6 +230,7 @@ def test_evaluate_hook_reports_every_method_and_tracker(room, tmp_path):
 def test_evaluate_hook_repairs_a_plan_through_the_block(room, tmp_path):
     from argparse import Namespace
 
+    from momo_rl.evaluation.cli import EvaluationError
     from momo_rl.evaluation.closed_loop import evaluate
 
     through = np.array([[[(-1.0, 0.0, 0, 0), (1.0, 0.0, 0, 0)]]], dtype=np.float32)  # [Q=1, K=1, n=2, 4]
@@ -254,3 +255,12 @@ def test_evaluate_hook_repairs_a_plan_through_the_block(room, tmp_path):
     with np.load(tmp_path / "closed_loop.npz") as f:
         assert f["momo/pd/positions"][0, :, 1].max() > 1.0  # it went over the block, as demonstrated
         assert f["momo/pd/contact_steps"][0] == 0
+    assert report["protocol"]["refine"]["radius"] == 0.5 and report["protocol"]["refine"]["max_radius"] == 1.0
+    # the repair's settings come from the flags: with no clearance asked for, no leg needs repair
+    args.refine_clearance, args.refine_radius, args.refine_max_radius = 0.0, 0.3, 0.0
+    report = evaluate(context)
+    assert report["protocol"]["refine"]["radius"] == 0.3 and report["protocol"]["refine"]["max_radius"] == 0
+    assert report["refine"]["momo"]["plans_blocked_before"] == {"0.5": 0.0}
+    args.refine_radius = -1.0
+    with pytest.raises(EvaluationError, match="radius"):
+        evaluate(context)

@@ -73,7 +73,16 @@ class ClosedLoopConfig:
     # repair legs that cut through obstacles with demonstrated passages before executing
     # (momo_rl.planning.refine); the open-loop metrics always use the unrepaired plans
     refine: bool = True
+    # the repair's settings (momo_rl.planning.refine.RefineConfig): clearance, passage radius, widest retry
+    # radius, Δ tolerance; the rest of RefineConfig keeps its defaults
     refine_clearance: float = RefineConfig.clearance
+    refine_radius: float = RefineConfig.radius
+    refine_max_radius: float = RefineConfig.max_radius
+    refine_delta_tolerance: float = RefineConfig.delta_tolerance
+
+    def refine_config(self) -> RefineConfig:
+        return RefineConfig(clearance=self.refine_clearance, radius=self.refine_radius,
+                            max_radius=self.refine_max_radius, delta_tolerance=self.refine_delta_tolerance)
 
     def validate(self) -> None:
         if not (self.switch_radius > 0 and self.goal_radius > 0):
@@ -84,7 +93,7 @@ class ClosedLoopConfig:
             raise ValueError(f"alpha must lie in (0, 1), got {self.alpha}")
         if self.lookahead < 0:
             raise ValueError(f"lookahead must be >= 0 (0: off), got {self.lookahead}")
-        RefineConfig(clearance=self.refine_clearance).validate()
+        self.refine_config().validate()
 
 
 class WaypointFollower(Transform):
@@ -503,6 +512,24 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=ClosedLoopConfig.refine_clearance,
         help="metres: a leg closer than this to an obstacle is repaired",
     )
+    g.add_argument(
+        "--refine-radius",
+        type=float,
+        default=ClosedLoopConfig.refine_radius,
+        help="metres: a repairing passage starts and ends this close to the leg's two ends",
+    )
+    g.add_argument(
+        "--refine-max-radius",
+        type=float,
+        default=ClosedLoopConfig.refine_max_radius,
+        help="metres: a leg with no passage is retried at twice the radius, up to this",
+    )
+    g.add_argument(
+        "--refine-delta-tolerance",
+        type=float,
+        default=ClosedLoopConfig.refine_delta_tolerance,
+        help="passages whose trajectory Δ is at most this above the best match to the plan's Δ",
+    )
 
 
 def evaluate(context: Any) -> dict[str, Any]:
@@ -512,16 +539,10 @@ def evaluate(context: Any) -> dict[str, Any]:
 
     args = context.args
     alpha = float(context.dataset.meta.get("alpha", 0.9))
-    cfg = ClosedLoopConfig(
-        switch_radius=getattr(args, "switch_radius", ClosedLoopConfig.switch_radius),
-        waypoint_steps=getattr(args, "waypoint_steps", ClosedLoopConfig.waypoint_steps),
-        goal_radius=getattr(args, "goal_radius", ClosedLoopConfig.goal_radius),
-        max_steps=getattr(args, "max_steps", ClosedLoopConfig.max_steps),
-        alpha=alpha,
-        lookahead=getattr(args, "lookahead", ClosedLoopConfig.lookahead),
-        refine=getattr(args, "refine", ClosedLoopConfig.refine),
-        refine_clearance=getattr(args, "refine_clearance", ClosedLoopConfig.refine_clearance),
-    )
+    # the CLI's flags are named after ClosedLoopConfig's fields (absent ones keep their defaults)
+    given = {f.name: getattr(args, f.name) for f in dataclasses.fields(ClosedLoopConfig)
+             if f.name != "alpha" and hasattr(args, f.name)}
+    cfg = ClosedLoopConfig(**given, alpha=alpha)
     try:
         cfg.validate()
     except ValueError as e:
@@ -553,8 +574,7 @@ def evaluate(context: Any) -> dict[str, Any]:
             "costs": "δ of the state reached at each step, up to arrival (or max_steps)",
             "steps_to_goal": "max_steps for a failed rollout (censored); steps_to_goal_reached and the "
                              "headline spearman_delta_steps: the queries that reached the goal at every Δ",
-            "refine": (dataclasses.asdict(RefineConfig(clearance=cfg.refine_clearance)) if cfg.refine
-                       else None),
+            "refine": dataclasses.asdict(cfg.refine_config()) if cfg.refine else None,
         },
         "methods": {},
         "refine": {},
@@ -575,7 +595,7 @@ def evaluate(context: Any) -> dict[str, Any]:
                 preference,
                 demonstrations,
                 context.grid_map,
-                RefineConfig(clearance=cfg.refine_clearance),
+                cfg.refine_config(),
             )
             report["refine"][method] = refine_summary(refined, q, context.deltas,
                                                                  time.perf_counter() - tic)
