@@ -472,63 +472,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="SAC tracker checkpoint (train_tracker.py run dir or tracker.pt); repeatable. "
         "The PD controller is always evaluated too, as 'pd'",
     )
-    g.add_argument(
-        "--switch-radius",
-        type=float,
-        default=ClosedLoopConfig.switch_radius,
-        help="metres: next waypoint inside this distance",
+    # (flag, type, help); each flag's dest is the ClosedLoopConfig field it sets, its default the field's
+    numeric = (
+        ("--switch-radius", float, "metres: next waypoint inside this distance"),
+        ("--waypoint-steps", int, "next waypoint after this many steps on one"),
+        ("--goal-radius", float, "metres: success inside this distance of the goal"),
+        ("--max-steps", int, "step budget per rollout"),
+        ("--lookahead", float, "metres: feed the tracker a carrot at most this far towards its waypoint "
+                               "(0: the waypoint)"),
+        ("--refine-clearance", float, "metres: a leg closer than this to an obstacle is repaired"),
+        ("--refine-radius", float, "metres: a repairing passage starts and ends this close to the leg's "
+                                   "two ends"),
+        ("--refine-max-radius", float, "metres: a leg with no passage is retried at twice the radius, up "
+                                       "to this"),
+        ("--refine-delta-tolerance", float, "passages whose trajectory Δ is at most this above the best "
+                                            "match to the plan's Δ"),
     )
-    g.add_argument(
-        "--waypoint-steps",
-        type=int,
-        default=ClosedLoopConfig.waypoint_steps,
-        help="next waypoint after this many steps on one",
-    )
-    g.add_argument(
-        "--goal-radius",
-        type=float,
-        default=ClosedLoopConfig.goal_radius,
-        help="metres: success inside this distance of the goal",
-    )
-    g.add_argument(
-        "--max-steps", type=int, default=ClosedLoopConfig.max_steps, help="step budget per rollout"
-    )
-    g.add_argument(
-        "--lookahead",
-        type=float,
-        default=ClosedLoopConfig.lookahead,
-        help="metres: feed the tracker a carrot at most this far towards its waypoint (0: the waypoint)",
-    )
+    for flag, kind, help_text in numeric:
+        field_name = flag[2:].replace("-", "_")
+        g.add_argument(flag, type=kind, default=getattr(ClosedLoopConfig, field_name), help=help_text)
     g.add_argument(
         "--no-refine",
         dest="refine",
         action="store_false",
         help="execute the plans as decoded: do not replace legs that cut through obstacles by "
         "demonstrated passages (momo_rl.planning.refine)",
-    )
-    g.add_argument(
-        "--refine-clearance",
-        type=float,
-        default=ClosedLoopConfig.refine_clearance,
-        help="metres: a leg closer than this to an obstacle is repaired",
-    )
-    g.add_argument(
-        "--refine-radius",
-        type=float,
-        default=ClosedLoopConfig.refine_radius,
-        help="metres: a repairing passage starts and ends this close to the leg's two ends",
-    )
-    g.add_argument(
-        "--refine-max-radius",
-        type=float,
-        default=ClosedLoopConfig.refine_max_radius,
-        help="metres: a leg with no passage is retried at twice the radius, up to this",
-    )
-    g.add_argument(
-        "--refine-delta-tolerance",
-        type=float,
-        default=ClosedLoopConfig.refine_delta_tolerance,
-        help="passages whose trajectory Δ is at most this above the best match to the plan's Δ",
     )
 
 
