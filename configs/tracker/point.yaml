@@ -8,7 +8,8 @@
 # steps=100000: 0.89-0.93 from 40k to 100k frames (0.88 at 100k, 1014 s): more frames do not reach 95 %
 # there. Tried at 50k frames, seed 0, one thread each, two runs side by side: sac.hidden=256 0.91 (751 s);
 # sac.hidden=256 sac.depth=3 0.87 @ 30k (stopped); env.hidden_goal_fraction=0.5 (half the training goals
-# behind a wall) 0.88 (521 s); sac.her_ratio=0.5 0.87 (506 s); sac.gamma=0.99 0.93, 0.995 0.89 (503 s each).
+# behind a wall) 0.88 (521 s); sac.her_ratio=0.5 0.87 (506 s); sac.gamma=0.99 0.93, 0.995 0.89 (503 s each);
+# range readings of the walls appended to the observation (8 rays to 1 m / 16 to 1.5 m; not kept) 0.87 / 0.90.
 # The misses are goals round a corner: the
 # shipped apartment tracker on two fresh sets of 512 goals (seeds 1, 2) scores 0.91 overall, 0.98-0.99 on
 # goals in line of sight from the start, 0.69-0.79 on the 27-35 % a wall hides. Plan legs are ~0.5 m
