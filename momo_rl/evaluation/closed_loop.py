@@ -436,7 +436,8 @@ def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title:
     from momo_rl.evaluation import plots
 
     plt = plots.plt
-    fig, axes = plt.subplots(1, 3, figsize=(14.0, 3.8))
+    fig, axes = plt.subplots(1, 3, figsize=(14.0, 3.8), layout="constrained")
+    lowest = 1.0
     for i, (name, s) in enumerate(summaries.items()):
         d = np.asarray(s["deltas"])
         for ax, metric in zip(axes[:2], ("realized_cvar", "steps_to_goal_reached")):
@@ -449,6 +450,9 @@ def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title:
             ax.fill_between(d, lo, hi, color=f"C{i}", alpha=0.18, lw=0)
         rate = np.array([v["rate"] for v in s["success_by_delta"].values()])
         axes[2].plot(d, rate, "-o", ms=3, color=f"C{i}", label=name)
+        lowest = min(lowest, float(rate.min()))
+    # a fixed top and a bottom at least 0.2 below it: a 1 % dip should look like one
+    axes[2].set_ylim(min(0.8, lowest - 0.05), 1.01)
     for ax, label in zip(axes, ("realised CVaR_α", "steps to goal (queries reached at every Δ)",
                                 "success rate")):
         ax.set_xlabel("preference Δ")
