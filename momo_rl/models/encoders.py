@@ -65,6 +65,8 @@ class ResidualMLP(nn.Module):
         in cache and are allocated once (50k states, width 64, 2 threads: ≈ 22 ms against ≈ 35 ms).
         The same ops on the same values; only a matmul kernel's blocking (so its summation order) may
         change with the row count: equal up to float rounding (on that 50k benchmark, bit for bit).
+        Not :meth:`trunk` per chunk with a scratch buffer: that recomputes the block products W2 W1 and
+        the FiLM shifts for every chunk (measured: 23.2 against 20.5 ms per 50k encode under the profiler).
         """
         w = self.width
         film = scales is not None

@@ -59,7 +59,8 @@ class RefineConfig:
         if not (self.radius > 0 and self.spacing > 0):
             raise ValueError(f"radius and spacing must be > 0 metres, got {self.radius}, {self.spacing}")
         if not self.max_radius >= 0:
-            raise ValueError(f"max_radius must be >= 0 metres (0: no wider retry), got {self.max_radius}")
+            raise ValueError(f"max_radius must be >= 0 metres (<= radius: no wider retry), "
+                             f"got {self.max_radius}")
         if not 0 <= self.delta_tolerance <= 1:
             raise ValueError(f"delta_tolerance must be in [0, 1], got {self.delta_tolerance}")
         if self.rounds < 0:
