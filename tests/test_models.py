@@ -1,5 +1,6 @@
 """Representations: the interface contract, Δ validation, and learning a Δ-dependent world."""
 
+import dataclasses
 import math
 
 import pytest
@@ -261,9 +262,9 @@ def test_in_place_inference_trunk_is_bitwise_the_autograd_one(kind, film_inner):
 
 
 @pytest.mark.parametrize("kind, film_inner", [("momo", False), ("momo", True), ("ivi", False)])
-def test_chunked_cpu_inference_is_bitwise_the_one_piece_encode(kind, film_inner, monkeypatch):
-    """Many rows without autograd go through reused buffers, chunk by chunk: the same ψ up to rounding
-    (a matmul kernel's blocking, hence its summation order, may depend on the row count)."""
+def test_chunked_cpu_inference_is_the_one_piece_encode(kind, film_inner, monkeypatch):
+    """Many rows without autograd go through a frozen encoder, chunk by chunk through reused buffers: the
+    same ψ up to rounding (FiLM folded into the input layer, a matmul's blocking depends on its rows)."""
     torch.manual_seed(2)
     m = make_representation(ModelConfig(kind=kind, film_inner=film_inner, **SMALL))
     if kind == "momo":
@@ -276,14 +277,44 @@ def test_chunked_cpu_inference_is_bitwise_the_one_piece_encode(kind, film_inner,
         whole = m.encode(obs, delta)
         monkeypatch.setattr(type(enc), "cpu_inference_rows", 7)  # 8 chunks, the last one short
         calls = []
-        original = type(enc)._inference_in_chunks
-        monkeypatch.setattr(type(enc), "_inference_in_chunks",
-                            lambda self, *a: calls.append(a[-1]) or original(self, *a))
+        original = type(enc).freeze
+        monkeypatch.setattr(type(enc), "freeze", lambda self, *a: calls.append(1) or original(self, *a))
         chunked = m.encode(obs, delta)
-        assert calls == [7]
-        torch.testing.assert_close(chunked, whole, rtol=1e-6, atol=1e-7)
+        assert calls == [1]
+        torch.testing.assert_close(chunked, whole, rtol=1e-6, atol=1e-6)
         if kind == "momo":  # a Δ per row has per-row (λ, β): the one-piece path
             calls.clear()
             m.encode(obs, torch.rand(50, 1))
             assert calls == []
-    assert m.encode(obs, delta).requires_grad and calls in ([], [7])  # with autograd: never chunked
+    assert m.encode(obs, delta).requires_grad and calls in ([], [1])  # with autograd: never frozen
+
+
+@pytest.mark.parametrize("film_inner", [False, True])
+def test_encoder_at_one_delta_is_encode_at_that_delta(film_inner):
+    """``encoder_at(Δ)`` is ψ_Δ with the Δ-only work done once: equal to ``encode`` up to rounding, for
+    any number of rows (one piece or chunks), and unchanged if the parameters change afterwards."""
+    torch.manual_seed(3)
+    m = make_representation(ModelConfig(kind="momo", film_inner=film_inner, **SMALL))
+    _perturb_film(m)
+    obs = torch.randn(40, 4)
+    psi = m.encoder_at(torch.tensor(0.7))
+    for rows in (2, 40):
+        with torch.no_grad():
+            torch.testing.assert_close(psi(obs[:rows]), m.encode(obs[:rows], 0.7), rtol=1e-6, atol=1e-6)
+    chunked = dataclasses.replace(psi, rows=6)
+    torch.testing.assert_close(chunked(obs), psi(obs), rtol=1e-6, atol=1e-6)
+    assert not psi(obs).requires_grad
+    before = psi(obs)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(1.0)
+    assert torch.equal(psi(obs), before)
+    with pytest.raises(ValueError, match="one Δ"):
+        m.encoder_at(torch.tensor([0.1, 0.2]))
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        m.encoder_at(1.5)
+    with pytest.raises(ValueError, match=r"inputs \[N, 4\]"):
+        psi(torch.randn(3, 5))
+    ivi = make_representation(ModelConfig(kind="ivi", **SMALL))
+    with torch.no_grad():
+        torch.testing.assert_close(ivi.encoder_at()(obs), ivi.encode(obs))

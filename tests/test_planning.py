@@ -282,6 +282,12 @@ def test_kdtree_and_torch_backends_agree_with_float64_brute_force(k: int) -> Non
     assert SupportIndex(torch.randn(100, 12)).backend == "torch"
     with pytest.raises(ValueError, match="NaN or inf"):
         SupportIndex(torch.full((3, 4), float("nan")))
+    one_inf = torch.zeros(3, 4)
+    one_inf[1, 2] = float("-inf")
+    with pytest.raises(ValueError, match="NaN or inf"):
+        SupportIndex(one_inf)
+    with pytest.raises(ValueError, match="near float overflow"):  # finite entries whose sum overflows
+        SupportIndex(torch.full((3, 4), 3e38))
     with pytest.raises(ValueError, match="backend"):
         SupportIndex(support, backend="faiss")
 
@@ -488,3 +494,29 @@ def test_planner_with_the_project_representations(kind: str) -> None:
             else:
                 support_latent = rep.encode(support_obs, support_delta)
             assert torch.equal(waypoints[i], brute_decode(latents[i], support_latent, support_obs))
+
+
+def test_momo_condition_networks_run_once_per_queried_delta() -> None:
+    """The support and every query's endpoints at one Δ share one frozen ψ_Δ: the FiLM generator runs
+    once per new Δ (not once for the support and again for the endpoints) and not at all when warm."""
+    from momo_rl.models.config import ModelConfig
+    from momo_rl.models.representation import make_representation
+
+    torch.manual_seed(0)
+    rep = make_representation(ModelConfig(kind="momo", width=16, n_blocks=1, film_width=16, film_layers=1))
+    calls: list[int] = []
+    rep.film.register_forward_hook(lambda *_: calls.append(1))
+    support_obs, support_delta = make_support(300)
+    planner = MoMoPlanner(rep, support_obs, support_delta, n_waypoints=4, cache_size=2)
+    s0, sg = queries(2)
+    planner.plan(s0, sg, 0.4)
+    assert len(calls) == 1
+    planner.plan(sg, s0, 0.4)
+    assert len(calls) == 1  # warm: nothing recomputed
+    planner.plan(s0, sg, torch.tensor([0.1, 0.4]))
+    assert len(calls) == 2  # only the new Δ
+    planner.plan(s0, sg, 0.7)  # evicts 0.1, the least recently used
+    planner.plan(s0, sg, 0.4)
+    assert len(calls) == 3 and len(planner.planner._encoders) == 2
+    planner.plan(s0, sg, 0.1)
+    assert len(calls) == 4

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -19,8 +20,8 @@ class ResidualMLP(nn.Module):
     [1, B, w]) without copying the input layer.
     """
 
-    # Inference on many rows on CPU goes in chunks of this many, through two reused [rows, width] buffers
-    # (see :meth:`_inference_in_chunks`); 0 turns it off.
+    # Inference on more rows than this on CPU (no autograd, one Δ) goes through :meth:`freeze`, in chunks
+    # of this many rows through two reused [rows, width] buffers (see :class:`FrozenEncoder`); 0 turns it off.
     cpu_inference_rows: int = 8192
 
     def __init__(self, in_dim: int, out_dim: int, width: int = 64, n_blocks: int = 5,
@@ -44,7 +45,7 @@ class ResidualMLP(nn.Module):
         rows = self.cpu_inference_rows
         if (rows and x.device.type == "cpu" and x.dim() == 2 and x.shape[0] > rows
                 and not torch.is_grad_enabled() and self._shared(scales, shifts)):
-            return self._inference_in_chunks(x, scales, shifts, rows)
+            return self.freeze(scales, shifts)(x)
         # the input layer's output is this call's own temporary: without autograd the trunk may overwrite it
         return self.trunk(self.input(x), scales, shifts, reuse_input=True)
 
@@ -55,59 +56,36 @@ class ResidualMLP(nn.Module):
         return (shifts is not None and len(scales) == len(shifts) == self.num_sites
                 and all(t.numel() == self.width for t in (*scales, *shifts)))
 
-    def _inference_in_chunks(self, x: Tensor, scales: Sequence[Tensor] | None,
-                             shifts: Sequence[Tensor] | None, rows: int) -> Tensor:
-        """The trunk's ops, value for value, ``rows`` rows at a time into two reused buffers.
-
-        Why: a 50k-row encode (the planner's support under a new Δ) is bound by memory, not by its
-        [N, 64] × [64, 64] matmuls: each op of the one-piece trunk allocates and faults in a fresh
-        12.8 MB tensor and streams it through DRAM. In 8192-row chunks the two [rows, width] buffers stay
-        in cache and are allocated once (50k states, width 64, 2 threads: ≈ 22 ms against ≈ 35 ms).
-        The same ops on the same values; only a matmul kernel's blocking (so its summation order) may
-        change with the row count: equal up to float rounding (on that 50k benchmark, bit for bit).
-        Not :meth:`trunk` per chunk with a scratch buffer: that recomputes the block products W2 W1 and
-        the FiLM shifts for every chunk (measured: 23.2 against 20.5 ms per 50k encode under the profiler).
-        """
-        w = self.width
-        film = scales is not None
-        sc = [t.reshape(w) for t in scales] if film else None
-        sh = [t.reshape(w) for t in shifts] if film else None
-        blocks = []
-        site = 1
-        for inner, outer in zip(self.inner, self.outer):
-            weight = (outer.weight @ inner.weight).t()
-            bias = torch.addmv(outer.bias, outer.weight, inner.bias)
-            inner_site = None
-            if film and self.film_inner:
-                inner_site, site = site, site + 1
-            shift = torch.addcmul(sh[site], sc[site], bias) if film else bias
-            blocks.append((weight, inner_site, site if film else None, shift))
-            site += 1
-        out = x.new_empty(x.shape[0], self.out_dim)
-        h_buf, a_buf = x.new_empty(rows, w), x.new_empty(rows, w)
-        w_in, w_out = self.input.weight.t(), self.output.weight.t()
-        for start in range(0, x.shape[0], rows):
-            chunk = x[start : start + rows]
-            n = chunk.shape[0]
-            h, a = h_buf[:n], a_buf[:n]
-            torch.addmm(self.input.bias, chunk, w_in, out=h)
-            if film:
-                torch.addcmul(sh[0], sc[0], h, out=h)
-            F.silu(h, inplace=True)
-            for weight, inner_site, film_site, shift in blocks:
-                if inner_site is not None:
-                    torch.addcmul(sh[inner_site], sc[inner_site], h, out=a)
-                    F.silu(a, inplace=True)
+    def freeze(self, scales: Sequence[Tensor] | None = None,
+               shifts: Sequence[Tensor] | None = None) -> FrozenEncoder:
+        """This encoder at one (λ, β) per site (one Δ; none without FiLM) as inference-only weights."""
+        if not self._shared(scales, shifts):
+            raise ValueError(f"freeze needs no FiLM or one (λ, β) of {self.width} values for each of the "
+                             f"{self.num_sites} sites")
+        with torch.no_grad():
+            w = self.width
+            sc = [t.reshape(w) for t in scales] if scales is not None else None
+            sh = [t.reshape(w) for t in shifts] if shifts is not None else None
+            w_in, b_in = self.input.weight, self.input.bias
+            if sc is not None:
+                w_in, b_in = sc[0].unsqueeze(1) * w_in, torch.addcmul(sh[0], sc[0], b_in)
+            blocks = []
+            site = 1
+            for inner, outer in zip(self.inner, self.outer):
+                weight_t = (outer.weight @ inner.weight).t()
+                bias = torch.addmv(outer.bias, outer.weight, inner.bias)
+                inner_film = None
+                if sc is not None and self.film_inner:
+                    inner_film, site = (sc[site], sh[site]), site + 1
+                if sc is None:
+                    blocks.append(FrozenBlock(weight_t, inner_film, None, bias))
                 else:
-                    torch.ops.aten.silu.out(h, out=a)
-                h.addmm_(a, weight)  # h + a Wᵀ: the residual sum, in place
-                if film_site is not None:
-                    torch.addcmul(shift, sc[film_site], h, out=h)
-                else:
-                    h.add_(shift)
-                F.silu(h, inplace=True)
-            torch.addmm(self.output.bias, h, w_out, out=out[start : start + n])
-        return out
+                    shift = torch.addcmul(sh[site], sc[site], bias)
+                    blocks.append(FrozenBlock(weight_t, inner_film, sc[site], shift))
+                site += 1
+            # copies, not views of the parameters: a frozen encoder stays what it was if training goes on
+            return FrozenEncoder(w_in.t().clone(), b_in.clone(), tuple(blocks), self.output.weight.clone(),
+                                 self.output.bias.unsqueeze(1).clone(), self.cpu_inference_rows)
 
     def trunk(self, h: Tensor, scales: Sequence[Tensor] | None = None,
               shifts: Sequence[Tensor] | None = None, dtype: torch.dtype | None = None,
@@ -161,3 +139,71 @@ class ResidualMLP(nn.Module):
                 flat = torch.addmm(flat, a, weight.t())  # x + a Wᵀ
             x = act(flat.reshape(x.shape), bias)
         return F.linear(x, self.output.weight.to(x.dtype), self.output.bias.to(x.dtype))
+
+
+@dataclass(frozen=True)
+class FrozenBlock:
+    """One residual block at a fixed Δ: x ← swish(scale⊙(x + a Wᵀ) + shift), a = swish(x) or, with
+    ``inner`` = (λ, β), swish(λ⊙x + β). ``shift`` holds the block's bias c (scale⊙c + β)."""
+
+    weight_t: Tensor  # (W2 W1)ᵀ [w, w]: no nonlinearity between the two layers
+    inner: tuple[Tensor, Tensor] | None
+    scale: Tensor | None
+    shift: Tensor
+
+
+@dataclass(frozen=True)
+class FrozenEncoder:
+    """ψ (ψ_Δ at one Δ) as plain inference weights: ``FrozenEncoder(x)`` for x [N, d_in] → [N, d_out].
+
+    Made by :meth:`ResidualMLP.freeze`; computes what the encoder computes at that Δ, equal up to float
+    rounding, without autograd. Freezing once per Δ does the Δ-only work once (the FiLM generator, the
+    block products W2 W1, the FiLM shifts): a planner keeps one per queried Δ and encodes both the
+    held-out set and every query's endpoints with it.
+
+    How, and why (CPU, 50k rows, width 64, 2 threads): rows go in chunks of ``rows`` (8192) through two
+    reused [rows, width] buffers: the one-piece trunk allocates, faults in and streams a fresh 12.8 MB
+    tensor through DRAM per op (≈ 35 ms against ≈ 21 ms). The input site's FiLM is folded into the
+    input layer (λ⊙(W x + b) + β = (λW) x + (λ⊙b + β)), and the [N, d_out] output is computed
+    transposed, Wₒ hᵀ into a [d_out, N] buffer (MKL's [N, 64] × [64, 4] is ≈ 2× slower than
+    [4, 64] × [64, N]), so the result is that buffer's transpose: a column-major view, whose columns
+    the nearest-neighbour search reads as contiguous rows. Off the CPU it runs in one piece.
+    """
+
+    w_in: Tensor  # [d_in, w]
+    b_in: Tensor  # [w]
+    blocks: tuple[FrozenBlock, ...]
+    w_out: Tensor  # [d_out, w]
+    b_out: Tensor  # [d_out, 1]
+    rows: int = 8192
+
+    def __call__(self, x: Tensor) -> Tensor:
+        if x.dim() != 2 or x.shape[1] != self.w_in.shape[0]:
+            raise ValueError(f"frozen encoder expects inputs [N, {self.w_in.shape[0]}], got {tuple(x.shape)}")
+        with torch.no_grad():
+            n_rows = x.shape[0]
+            rows = self.rows if (self.rows and x.device.type == "cpu") else n_rows
+            rows = max(1, min(rows, n_rows))
+            width = self.w_in.shape[1]
+            out_t = x.new_empty(self.w_out.shape[0], n_rows)
+            h_buf, a_buf = x.new_empty(rows, width), x.new_empty(rows, width)
+            for start in range(0, n_rows, rows):
+                chunk = x[start : start + rows]
+                n = chunk.shape[0]
+                h, a = h_buf[:n], a_buf[:n]
+                torch.addmm(self.b_in, chunk, self.w_in, out=h)
+                F.silu(h, inplace=True)
+                for block in self.blocks:
+                    if block.inner is not None:
+                        torch.addcmul(block.inner[1], block.inner[0], h, out=a)
+                        F.silu(a, inplace=True)
+                    else:
+                        torch.ops.aten.silu.out(h, out=a)
+                    h.addmm_(a, block.weight_t)  # h + a Wᵀ: the residual sum, in place
+                    if block.scale is not None:
+                        torch.addcmul(block.shift, block.scale, h, out=h)
+                    else:
+                        h.add_(block.shift)
+                    F.silu(h, inplace=True)
+                torch.addmm(self.b_out, self.w_out, h.t(), out=out_t[:, start : start + n])
+            return out_t.t()

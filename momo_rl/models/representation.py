@@ -8,13 +8,14 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import torch
 from torch import Tensor, nn
 
 from momo_rl.models.conditioning import ConditionEmbedding, FiLMGenerator, LowRankTransition
 from momo_rl.models.config import ModelConfig
-from momo_rl.models.encoders import ResidualMLP
+from momo_rl.models.encoders import FrozenEncoder, ResidualMLP
 
 
 def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
@@ -85,6 +86,11 @@ class Representation(nn.Module):
 
     def encode(self, obs: Tensor, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError
+
+    def encoder_at(self, delta: Tensor | float | None = None) -> Callable[[Tensor], Tensor]:
+        """ψ at one Δ as a function of the observations [N, obs_dim] alone, for inference: a planner keeps
+        one per queried Δ. Kinds whose Δ-only work is costly (MoMo) do it once, here."""
+        return lambda obs: self.encode(obs, delta)
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError
@@ -183,6 +189,18 @@ class MoMoRepresentation(Representation):
         d = compact_delta(delta, obs.shape[:-1], obs.device).to(obs.dtype)
         scales, shifts = self.film(self.embedding(d))
         return self.encoder(obs, scales, shifts)
+
+    def encoder_at(self, delta: Tensor | float | None = None) -> FrozenEncoder:
+        """ψ_Δ at one Δ as a :class:`FrozenEncoder`: the Fourier embedding, the FiLM generator and the block
+        products run once here, not once per :meth:`encode` call."""
+        if delta is None:
+            raise ValueError(f"{self.kind} is preference-conditioned: encoder_at needs a Δ")
+        d = compact_delta(delta, device=self.lowrank.A0.device).to(self.lowrank.A0.dtype)
+        if d.numel() != 1:
+            raise ValueError(f"encoder_at takes one Δ, got shape {tuple(torch.as_tensor(delta).shape)}")
+        with torch.no_grad():
+            scales, shifts = self.film(self.embedding(d.reshape(1)))
+        return self.encoder.freeze(scales, shifts)
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         if delta is None:

@@ -96,8 +96,12 @@ class SupportIndex:
             raise ValueError(
                 f"support embeddings must have shape [M, d] with M > 0, got {tuple(embeddings.shape)}"
             )
-        if not bool(torch.isfinite(embeddings).all()):
-            raise ValueError("support embeddings contain NaN or inf: the representation is broken at this Δ")
+        # One sum is non-finite iff an entry is NaN or inf, or the entries are so large that it overflows:
+        # a 15 µs check on 50k × 4, against ≈ 0.3 ms for an elementwise isfinite (cold queries pay it).
+        if not bool(torch.isfinite(embeddings.sum())):
+            finite = bool(torch.isfinite(embeddings).all())
+            what = "values near float overflow" if finite else "NaN or inf"
+            raise ValueError(f"support embeddings contain {what}: the representation is broken at this Δ")
         self.small_query_elements = small_query_elements if backend == "auto" else 0
         if backend == "auto":
             low_dim = embeddings.shape[1] <= KDTREE_MAX_DIM

@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections import OrderedDict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -139,6 +139,7 @@ class LatentPlanner(nn.Module):
         self.backend: Backend = backend
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
+        self._encoders: OrderedDict[float, Callable[[Tensor], Tensor]] = OrderedDict()
         self._support = self._make_support()
         self._operators: OrderedDict[tuple[float | None, int], tuple[Tensor, Tensor]] = OrderedDict()
 
@@ -155,7 +156,7 @@ class LatentPlanner(nn.Module):
     def _make_support(self) -> SupportEmbeddings:
         own_delta = self.support_delta if self.state_augmented else None
         return SupportEmbeddings(
-            self.representation.encode,
+            self._embed,
             self.support_obs,
             own_delta,
             cache_size=self.cache_size,
@@ -168,7 +169,32 @@ class LatentPlanner(nn.Module):
         if hasattr(self, "_support"):
             self._support = self._make_support()
             self._operators.clear()
+            self._encoders.clear()
         return self
+
+    def encoder_at(self, delta: float) -> Callable[[Tensor], Tensor]:
+        """ψ_Δ at the queried Δ (``representation.encoder_at``, cached per Δ): it embeds the held-out set
+        and every query's endpoints, so the condition networks run once per Δ, not once per call."""
+        key = float(np.float32(delta))
+        hit = self._encoders.get(key)
+        if hit is not None:
+            self._encoders.move_to_end(key)
+            return hit
+        rep = self.representation
+        dtype, device = self.support_obs.dtype, self.support_obs.device
+        at = getattr(rep, "encoder_at", None)
+        delta_t = torch.tensor(key, dtype=dtype, device=device)
+        encoder = at(delta_t) if at is not None else (lambda obs: rep.encode(obs, delta_t))
+        self._encoders[key] = encoder
+        if len(self._encoders) > self.cache_size:
+            self._encoders.popitem(last=False)
+        return encoder
+
+    def _embed(self, obs: Tensor, delta: Tensor | None) -> Tensor:
+        """The support's embedding: under the queried Δ (0-d) through :meth:`encoder_at`, else ``encode``."""
+        if delta is not None and delta.dim() == 0 and self.decodes_under_query_delta:
+            return self.encoder_at(float(delta))(obs)
+        return self.representation.encode(obs, delta)
 
     def support_index(self, delta: float | None) -> SupportIndex:
         """The nearest-neighbour index over ψ(support) used to decode a query at ``delta`` (cached)."""
@@ -256,9 +282,12 @@ class LatentPlanner(nn.Module):
                 rows = (pref == value).nonzero().squeeze(1) if self.representation.conditioned else None
                 q0 = s0 if rows is None else s0[rows]
                 qg = sg if rows is None else sg[rows]
-                # A 0-d Δ means "one Δ for every row": the condition networks then run once, not per row.
-                shared = pref.new_tensor(value) if self.representation.conditioned else None
-                ends = self.representation.encode(torch.cat([q0, qg]), shared)
+                if self.decodes_under_query_delta:
+                    ends = self.encoder_at(value)(torch.cat([q0, qg]))
+                else:
+                    # A 0-d Δ means "one Δ for every row": the condition networks run once, not per row.
+                    shared = pref.new_tensor(value) if self.representation.conditioned else None
+                    ends = self.representation.encode(torch.cat([q0, qg]), shared)
                 z0, zg = ends.split(q0.shape[0])
                 P, Q = self.plan_operator(value, n)
                 z = apply_operator(P, Q, z0, zg)
