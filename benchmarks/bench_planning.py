@@ -10,7 +10,8 @@ Setup (issue 4): a randomly initialised MoMo representation with the paper's arc
 n = 12 waypoints.
 
 * cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, A_Δ and its solve, plan,
-  decode (median over 21 fresh Δ); ``cold_encode_support_ms`` is ψ_Δ(support) and its search index alone.
+  decode (median over 21 fresh Δ, quartiles beside it); ``cold_encode_support_ms`` is ψ_Δ(support) and
+  its search index alone.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
@@ -109,7 +110,8 @@ def main() -> None:
     fresh = iter(np.linspace(0.01, 0.99, 97).tolist())
     planner.plan(start, goal, next(fresh))  # first-call overheads (allocator, lazy init) are not "cold cache"
     # many fresh Δ: one cold query is ~30 ms and this VM's timings jump by ±30 % from minute to minute
-    cold = statistics.median(timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(21))
+    cold_runs = [timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(21)]
+    cold = statistics.median(cold_runs)
     # the share of "cold" that is ψ_Δ of the support (in the planner's chunks) and its index
     encode = statistics.median(
         timed(lambda: planner.planner.support_index(next(fresh)), device) for _ in range(21)
@@ -140,6 +142,7 @@ def main() -> None:
         "representation": "momo, random init, paper architecture (momo_rl.models)",
         "decoding_backend": planner.planner.support_index(0.5).backend,
         "cold_ms": round(cold, 3),
+        "cold_ms_quartiles": [round(q, 3) for q in statistics.quantiles(cold_runs, n=4)],
         "cold_encode_support_ms": round(encode, 3),
         "warm_ms": round(warm, 3),
         "batch1000_ms": round(batch, 3),
