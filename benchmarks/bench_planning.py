@@ -10,11 +10,13 @@ Setup (issue 4): a randomly initialised MoMo representation with the paper's arc
 n = 12 waypoints.
 
 * cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, A_Δ and its solve, plan,
-  decode (median over 21 fresh Δ, quartiles beside it); ``cold_encode_support_ms`` is ψ_Δ(support) and
+  decode (median over 41 fresh Δ, quartiles beside it); ``cold_encode_support_ms`` is ψ_Δ(support) and
   its search index alone.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
+* gemm_gflops_before_after: the encoder's [8192, 64] × [64, 64] matmul rate at the start and the end,
+  the machine's speed at the time (a shared VM's drifts by ±20 %).
 """
 
 from __future__ import annotations
@@ -73,6 +75,19 @@ def median_ms(fn: Callable[[], object], device: str, repeats: int, warmup: int =
     return statistics.median(timed(fn, device) for _ in range(repeats))
 
 
+def gemm_gflops(device: str) -> float:
+    """This machine's speed right now: the encoder's own [8192, 64] × [64, 64] matmul, in GFLOP/s.
+
+    A cold query is ≈ 45 % such matmuls (5 blocks × 50k rows) and ≈ 40 % swish; on a shared VM the rate
+    drifts by ±20 %, so it is recorded beside the timings it explains."""
+    a = torch.randn(8192, 64, device=device)
+    w = torch.randn(64, 64, device=device)
+    out = torch.empty(8192, 64, device=device)
+    reps = 50
+    ms = median_ms(lambda: [torch.mm(a, w, out=out) for _ in range(reps)], device, 5)
+    return 2 * 8192 * 64 * 64 * reps / (ms * 1e-3) / 1e9
+
+
 def support_states(n: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     grid = load_map("four_obstacles")
     rng = np.random.default_rng(seed)
@@ -99,6 +114,7 @@ def main() -> None:
     torch.manual_seed(0)
     device = args.device
 
+    gemm_before = gemm_gflops(device)
     rep = make_representation(ModelConfig(kind="momo", latent_dim=4), device=device).eval()
     obs, delta = support_states(args.support, 0, device)
     planner = MoMoPlanner(rep, obs, delta, args.waypoints, device=device)
@@ -106,16 +122,16 @@ def main() -> None:
     queries = torch.randint(0, args.support, (2, 1000), generator=torch.Generator().manual_seed(1))
     starts, goals = obs[queries[0]], obs[queries[1]]
 
-    # cold: a fresh planner cache for every measurement, each at a Δ never queried before
-    fresh = iter(np.linspace(0.01, 0.99, 97).tolist())
+    # cold: every measurement at a Δ never queried before (nothing cached for it)
+    fresh = iter(np.linspace(0.005, 0.995, 199).tolist())
     planner.plan(start, goal, next(fresh))  # first-call overheads (allocator, lazy init) are not "cold cache"
-    # many fresh Δ: one cold query is ~30 ms and this VM's timings jump by ±30 % from minute to minute
-    cold_runs = [timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(21)]
-    cold = statistics.median(cold_runs)
-    # the share of "cold" that is ψ_Δ of the support (in the planner's chunks) and its index
-    encode = statistics.median(
-        timed(lambda: planner.planner.support_index(next(fresh)), device) for _ in range(21)
-    )
+    # Many fresh Δ, and the cold query interleaved with its ψ_Δ(support) share: this VM's speed drifts by
+    # ±20 % from minute to minute, which would otherwise land on one of the two and not the other.
+    cold_runs, encode_runs = [], []
+    for _ in range(41):
+        cold_runs.append(timed(lambda: planner.plan(start, goal, next(fresh)), device))
+        encode_runs.append(timed(lambda: planner.planner.support_index(next(fresh)), device))
+    cold, encode = statistics.median(cold_runs), statistics.median(encode_runs)
     warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
     batch = median_ms(lambda: planner.plan(starts, goals, 0.5), device, max(5, args.repeats // 5))
     batch_cold = statistics.median(
@@ -150,6 +166,7 @@ def main() -> None:
         "solve_ms_by_n": {k: round(v, 3) for k, v in solve.items()},
         "solve_ms_per_waypoint": {k: round(v / int(k), 4) for k, v in solve.items()},
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),  # > cores: timings are disturbed
+        "gemm_gflops_before_after": [round(gemm_before, 1), round(gemm_gflops(device), 1)],
         "command": "python benchmarks/bench_planning.py " + " ".join(sys.argv[1:]),
     }
     for k, v in result.items():
