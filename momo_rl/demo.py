@@ -43,7 +43,7 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from momo_rl.config import CONFIG_DIR, REPO_ROOT, load_config
+from momo_rl.config import CONFIG_DIR, REPO_ROOT, git_commit, load_config
 from momo_rl.io import ExistsError, atomic_write_json
 
 MAP = "four_obstacles"
@@ -296,7 +296,12 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     out, pretrained = Path(out), Path(pretrained)
     done = None if overwrite else finished_demo(out, recipe_name, retrain)
     if done is not None:  # idempotent: a second run reports the first one instead of failing
-        print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
+        made_at, now = done.get("git_commit"), git_commit()
+        if made_at and now and made_at != now:  # the results are kept, but say they are another code's
+            print(f"[demo] {out} holds a finished demo ({recipe_name}) made by commit {made_at[:10]}, not by "
+                  f"this checkout ({now[:10]}): its numbers below are that code's; --overwrite redoes it")
+        else:
+            print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
         print(format_summary(done))
         return done
     prepare_out_dir(out, overwrite)
@@ -359,7 +364,7 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
 
     summary = {**summarize(metrics), "recipe": recipe_name, "representation": str(momo),
                "tracker": None if tracker is None else str(tracker), "dataset": str(dataset),
-               "metrics": str(out / "eval" / "metrics.json"), "timings": timings}
+               "metrics": str(out / "eval" / "metrics.json"), "timings": timings, "git_commit": git_commit()}
     atomic_write_json(out / "summary.json", summary)
     note(f"done in {timings['total_s']} s; metrics and plots in {out / 'eval'}")
     print(format_summary(summary))

@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 
 from momo_rl.checkpoint import load_checkpoint, save_checkpoint
-from momo_rl.config import load_config
+from momo_rl.config import git_commit, load_config
 from momo_rl.data.dataset import write_dataset
 from momo_rl.data.synthetic import random_walk_transitions
 from momo_rl.demo import (
@@ -72,6 +72,16 @@ def check_idempotent_and_no_clobbering(demo: dict, tmp_path: Path, capsys) -> No
     assert main(["--recipe", "small", "--out", str(demo["out"]), "--no-progress"]) == 2  # another recipe
     assert "--overwrite" in capsys.readouterr().err
     assert (demo["out"] / "summary.json").stat().st_mtime_ns == before
+    if git_commit() is not None:  # a finished demo of other code: kept, and said to be that code's
+        older = tmp_path / "older-demo"
+        shutil.copytree(demo["out"], older)
+        summary = strict_json(older / "summary.json")
+        assert summary["git_commit"] == git_commit()
+        (older / "summary.json").write_text(json.dumps({**summary, "git_commit": "0" * 40}))
+        kept = (older / "summary.json").read_bytes()
+        assert main(["--recipe", "tiny", "--out", str(older), "--no-progress"]) == 0
+        assert "made by commit 0000000000, not by this checkout" in capsys.readouterr().out
+        assert (older / "summary.json").read_bytes() == kept
     foreign = tmp_path / "mine"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("keep me")
