@@ -12,6 +12,8 @@ n = 12 waypoints.
 * cold: a query at a Δ never seen before: embed the 50k support under ψ_Δ, A_Δ and its solve, plan,
   decode (median over 41 fresh Δ, quartiles beside it); ``cold_encode_support_ms`` is ψ_Δ(support) and
   its search index alone.
+* cold_encode_matmul_swish_floor_ms: that encode's matmuls and swishes alone (the same kernels and
+  shapes on buffers in place, nothing else): the float32 floor under a cold query.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
@@ -88,6 +90,29 @@ def gemm_gflops(device: str) -> float:
     return 2 * 8192 * 64 * 64 * reps / (ms * 1e-3) / 1e9
 
 
+def encode_floor_ms(rep: torch.nn.Module, n_rows: int, device: str) -> float:
+    """The support encode's [rows, w] × [w, w] matmuls and swishes alone, on buffers already in place.
+
+    The same kernels on the same shapes as the frozen encoder's chunks (nothing else: no FiLM, no input
+    or output layer, no allocation): what one cold query cannot go below with float32 kernels."""
+    enc = rep.encoder
+    rows = enc.cpu_inference_rows if device == "cpu" else n_rows
+    width, blocks = enc.width, enc.n_blocks
+    sizes = [min(rows, n_rows - s) for s in range(0, n_rows, rows)]
+    h, a = torch.randn(rows, width, device=device), torch.empty(rows, width, device=device)
+    w = torch.randn(width, width, device=device) / width
+    swishes = 1 + blocks * 2
+
+    def kernels() -> None:
+        for n in sizes:
+            for _ in range(blocks):
+                h[:n].addmm_(a[:n], w)
+            for _ in range(swishes):
+                torch.ops.aten.silu.out(h[:n], out=a[:n])
+
+    return median_ms(kernels, device, 21)
+
+
 def support_states(n: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     grid = load_map("four_obstacles")
     rng = np.random.default_rng(seed)
@@ -132,6 +157,7 @@ def main() -> None:
         cold_runs.append(timed(lambda: planner.plan(start, goal, next(fresh)), device))
         encode_runs.append(timed(lambda: planner.planner.support_index(next(fresh)), device))
     cold, encode = statistics.median(cold_runs), statistics.median(encode_runs)
+    floor = encode_floor_ms(rep, args.support, device)
     warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
     batch = median_ms(lambda: planner.plan(starts, goals, 0.5), device, max(5, args.repeats // 5))
     batch_cold = statistics.median(
@@ -160,6 +186,7 @@ def main() -> None:
         "cold_ms": round(cold, 3),
         "cold_ms_quartiles": [round(q, 3) for q in statistics.quantiles(cold_runs, n=4)],
         "cold_encode_support_ms": round(encode, 3),
+        "cold_encode_matmul_swish_floor_ms": round(floor, 3),
         "warm_ms": round(warm, 3),
         "batch1000_ms": round(batch, 3),
         "batch1000_cold_ms": round(batch_cold, 3),
