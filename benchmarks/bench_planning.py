@@ -90,8 +90,9 @@ def gemm_gflops(device: str) -> float:
     return 2 * 8192 * 64 * 64 * reps / (ms * 1e-3) / 1e9
 
 
-def encode_floor_ms(rep: torch.nn.Module, n_rows: int, device: str) -> float:
-    """The support encode's [rows, w] × [w, w] matmuls and swishes alone, on buffers already in place.
+def encode_floor(rep: torch.nn.Module, n_rows: int, device: str) -> Callable[[], None]:
+    """The support encode's [rows, w] × [w, w] matmuls and swishes alone, on buffers already in place
+    (returned as a function to time).
 
     The same kernels on the same shapes as the frozen encoder's chunks (nothing else: no FiLM, no input
     or output layer, no allocation): what one cold query cannot go below with float32 kernels."""
@@ -110,7 +111,7 @@ def encode_floor_ms(rep: torch.nn.Module, n_rows: int, device: str) -> float:
             for _ in range(swishes):
                 torch.ops.aten.silu.out(h[:n], out=a[:n])
 
-    return median_ms(kernels, device, 21)
+    return kernels
 
 
 def support_states(n: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,12 +153,14 @@ def main() -> None:
     planner.plan(start, goal, next(fresh))  # first-call overheads (allocator, lazy init) are not "cold cache"
     # Many fresh Δ, and the cold query interleaved with its ψ_Δ(support) share: this VM's speed drifts by
     # ±20 % from minute to minute, which would otherwise land on one of the two and not the other.
-    cold_runs, encode_runs = [], []
+    cold_runs, encode_runs, floor_runs = [], [], []
+    floor_kernels = encode_floor(rep, args.support, device)
+    floor_kernels()
     for _ in range(41):
         cold_runs.append(timed(lambda: planner.plan(start, goal, next(fresh)), device))
         encode_runs.append(timed(lambda: planner.planner.support_index(next(fresh)), device))
-    cold, encode = statistics.median(cold_runs), statistics.median(encode_runs)
-    floor = encode_floor_ms(rep, args.support, device)
+        floor_runs.append(timed(floor_kernels, device))
+    cold, encode, floor = (statistics.median(r) for r in (cold_runs, encode_runs, floor_runs))
     warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
     batch = median_ms(lambda: planner.plan(starts, goals, 0.5), device, max(5, args.repeats // 5))
     batch_cold = statistics.median(
