@@ -101,7 +101,9 @@ def encode_floor(rep: torch.nn.Module, n_rows: int, device: str) -> Callable[[],
     width, blocks = enc.width, enc.n_blocks
     sizes = [min(rows, n_rows - s) for s in range(0, n_rows, rows)]
     h, a = torch.randn(rows, width, device=device), torch.empty(rows, width, device=device)
-    w = torch.randn(width, width, device=device) / width
+    # zero weights keep h fixed (h += silu(h)·0): repeated in-place sums with random weights grow to inf
+    # and NaN, whose arithmetic is not the encoder's; the kernels do not look at the values
+    w = torch.zeros(width, width, device=device)
     swishes = 1 + blocks * 2
 
     def kernels() -> None:
