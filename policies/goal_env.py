@@ -144,6 +144,7 @@ class GridGoalSampler:
         graph = build_graph(grid_map)
         self.cells, self.cell_index = graph.cells, graph.index  # [F, 2], [H, W]
         hops = graph.distance  # [F, F], inf between disconnected cells
+        self.hops = hops
         self.candidates = [np.flatnonzero((h >= min_cells) & (h <= max_cells)) for h in hops]
         if not any(len(c) for c in self.candidates):
             raise ValueError(f"map {grid_map.name!r} has no free cells {min_cells}..{max_cells} steps apart")
@@ -163,6 +164,16 @@ class GridGoalSampler:
         rc = self.cells[cell_ids]
         centers = self.grid_map.cell_centers()[rc[:, 0], rc[:, 1]]
         return centers + rng.uniform(-self.half, self.half, size=(len(cell_ids), 2))
+
+    def moves(self, starts: np.ndarray, goals: np.ndarray) -> np.ndarray:
+        """Grid moves from each start's cell to its goal's cell ([n, 2], [n, 2] -> [n]; inf: unreachable)."""
+        shape = np.array(self.grid_map.shape) - 1
+        ids = [self.cell_index[tuple(np.clip(self.grid_map.xy_to_cell(xy), 0, shape).T)]
+               for xy in (starts, goals)]
+        out = np.full(len(starts), np.inf)
+        ok = (ids[0] >= 0) & (ids[1] >= 0)
+        out[ok] = self.hops[ids[0][ok], ids[1][ok]]
+        return out
 
     def starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         ok = np.flatnonzero([len(c) > 0 for c in self.candidates])
@@ -370,7 +381,9 @@ def evaluate_goal_reaching(
     All episodes run at once for ``cfg.max_steps`` steps, goals fixed (no chaining) and uniform over
     ``min_cells``..``max_cells`` (``hidden_goal_fraction`` is a training device, not scored). ``success``: the
     agent came within ``cfg.success_radius`` of its goal; ``steps``: mean first step it did so (failures
-    count ``max_steps``); ``final_distance``: mean distance to the goal at the end.
+    count ``max_steps``); ``final_distance``: mean distance to the goal at the end; ``success_<m>_moves``:
+    the success rate on the goals m grid moves away (a plan's legs are 1–2 moves; 4–5 are detours round
+    walls that only random goals ask for).
     """
     fixed = dataclasses.replace(cfg, chain_goals=False, hidden_goal_fraction=0.0)  # uniform goals
     env = make_goal_env(fixed, episodes, seed=seed, device=device)
@@ -381,8 +394,16 @@ def evaluate_goal_reaching(
     first = torch.where(reached.any(1), reached.float().argmax(1) + 1.0, never)
     last = rollout[:, -1]
     final_distance = (last.get(("next", "achieved_goal")) - last.get("goal")).norm(dim=-1)
-    return {
-        "success": reached[:, -1].float().mean().item(),
+    success = reached[:, -1].float()
+    result = {
+        "success": success.mean().item(),
         "steps": first.float().mean().item(),
         "final_distance": final_distance.mean().item(),
     }
+    starts = rollout[:, 0].get("achieved_goal").cpu().numpy()  # the reset positions
+    moves = env.sampler.moves(starts, last.get("goal").cpu().numpy())
+    for m in range(fixed.min_cells, fixed.max_cells + 1):
+        chosen = torch.as_tensor(moves == m, device=success.device)
+        if bool(chosen.any()):
+            result[f"success_{m}_moves"] = success[chosen].mean().item()
+    return result

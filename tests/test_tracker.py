@@ -7,6 +7,7 @@ import importlib.util
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from tensordict import TensorDict
@@ -16,7 +17,7 @@ from momo_rl.checkpoint import CheckpointError, list_checkpoints, load_checkpoin
 from momo_rl.config import ConfigError
 from momo_rl.envs.maps import load_map
 from momo_rl.io import ExistsError
-from policies.goal_env import GoalEnvConfig, evaluate_goal_reaching, make_goal_env
+from policies.goal_env import GoalEnvConfig, GridGoalSampler, evaluate_goal_reaching, make_goal_env
 from policies.sac import DeterministicPolicy, SACAgent, SACConfig, load_tracker, make_her_buffer
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -176,3 +177,24 @@ def test_batched_simulator_matches_the_gymnasium_env():
         cost, dist, contact = sim.safety()
         assert cost[1] == pytest.approx(info["cost"], abs=1e-6) and contact[1] == info["contact"]
         assert dist[1] == pytest.approx(info["obstacle_distance"], abs=1e-6)
+
+
+def test_success_is_broken_down_by_grid_moves_to_the_goal():
+    """``moves`` is the BFS distance of start and goal cells; the evaluation reports success per distance,
+    and the per-distance rates recombine into the overall one."""
+    sampler = GridGoalSampler(load_map("four_obstacles"), 2, 4)
+    rng = np.random.default_rng(0)
+    starts = sampler.starts(300, rng)
+    moves = sampler.moves(starts, sampler.goals(starts, rng))
+    assert set(np.unique(moves)) == {2.0, 3.0, 4.0}
+    assert (sampler.moves(starts, starts) == 0).all()
+    # standing still with a 0.6 m radius: only the nearest goals count as reached
+    cfg = GoalEnvConfig(min_cells=1, max_cells=3, max_steps=2, success_radius=0.6)
+    still = evaluate_goal_reaching(lambda td: td.set("action", torch.zeros(td.batch_size[0], 2)), cfg, 200)
+    by_moves = {m: still[f"success_{m}_moves"] for m in (1, 2, 3)}
+    assert by_moves[1] > by_moves[3] == 0.0
+    env = make_goal_env(cfg, 200, seed=0)  # the evaluation's own goals: same config, same seed
+    td = env.reset()
+    counts = np.bincount(env.sampler.moves(td["achieved_goal"].numpy(), td["goal"].numpy()).astype(int))
+    overall = sum(counts[m] * by_moves[m] for m in by_moves) / counts.sum()
+    assert overall == pytest.approx(still["success"])
