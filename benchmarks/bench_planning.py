@@ -13,7 +13,7 @@ n = 12 waypoints.
   decode (median over 41 fresh Δ, quartiles beside it); ``cold_encode_support_ms`` is ψ_Δ(support) and
   its search index alone.
 * cold_encode_matmul_swish_floor_ms: that encode's matmuls and swishes alone (the same kernels and
-  shapes on buffers in place, nothing else): the float32 floor under a cold query.
+  shapes on buffers in place, nothing else): what those float32 kernels cost of a cold query.
 * warm: the same query again at a cached Δ (median).
 * batch1000: 1000 queries at one (cached) Δ in one call; ``batch1000_cold_ms`` with an empty cache.
 * solve_ms_by_n: ``gauss_markov_waypoints`` alone, one query, n = 10, 100, 1000 (should grow linearly).
@@ -94,13 +94,14 @@ def encode_floor(rep: torch.nn.Module, n_rows: int, device: str) -> Callable[[],
     """The support encode's [rows, w] × [w, w] matmuls and swishes alone, on buffers already in place
     (returned as a function to time).
 
-    The same kernels on the same shapes as the frozen encoder's chunks (nothing else: no FiLM, no input
-    or output layer, no allocation): what one cold query cannot go below with float32 kernels."""
+    The same kernels on the same shapes as the frozen encoder's chunks and nothing else (no FiLM, no input
+    or output layer, no allocation): what these float32 kernels alone cost in a cold query; the FiLM
+    passes and the input and output layers (≈ 2.5 ms) come on top."""
     enc = rep.encoder
     rows = enc.cpu_inference_rows if device == "cpu" else n_rows
     width, blocks = enc.width, enc.n_blocks
     sizes = [min(rows, n_rows - s) for s in range(0, n_rows, rows)]
-    h, a = torch.randn(rows, width, device=device), torch.empty(rows, width, device=device)
+    h, a = torch.randn(rows, width, device=device), torch.zeros(rows, width, device=device)
     # zero weights keep h fixed (h += silu(h)·0): repeated in-place sums with random weights grow to inf
     # and NaN, whose arithmetic is not the encoder's; the kernels do not look at the values
     w = torch.zeros(width, width, device=device)

@@ -297,9 +297,10 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     done = None if overwrite else finished_demo(out, recipe_name, retrain)
     if done is not None:  # idempotent: a second run reports the first one instead of failing
         made_at, now = done.get("git_commit"), git_commit()
-        if made_at and now and made_at != now:  # the results are kept, but say they are another code's
-            print(f"[demo] {out} holds a finished demo ({recipe_name}) made by commit {made_at[:10]}, not by "
-                  f"this checkout ({now[:10]}): its numbers below are that code's; --overwrite redoes it")
+        if now and made_at != now:  # the results are kept, but say they are another code's
+            by = f"commit {made_at[:10]}" if made_at else "a version that did not record its commit"
+            print(f"[demo] {out} holds a finished demo ({recipe_name}) made by {by}, not by this checkout "
+                  f"({now[:10]}): its numbers below are that code's; --overwrite redoes it")
         else:
             print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
         print(format_summary(done))

@@ -382,8 +382,9 @@ def evaluate_goal_reaching(
     ``min_cells``..``max_cells`` (``hidden_goal_fraction`` is a training device, not scored). ``success``: the
     agent came within ``cfg.success_radius`` of its goal; ``steps``: mean first step it did so (failures
     count ``max_steps``); ``final_distance``: mean distance to the goal at the end; ``success_<m>_moves``:
-    the success rate on the goals m grid moves away (a plan's legs are 1–2 moves; 4–5 are detours round
-    walls that only random goals ask for).
+    the success rate on the ``goals_<m>_moves`` goals m grid moves away (a plan's legs are 1–2 moves;
+    4–5 are detours round walls that only random goals ask for). Goals are uniform over the candidate
+    cells, not over distances: farther distances, having more cells, get more of them.
     """
     fixed = dataclasses.replace(cfg, chain_goals=False, hidden_goal_fraction=0.0)  # uniform goals
     env = make_goal_env(fixed, episodes, seed=seed, device=device)
@@ -406,4 +407,5 @@ def evaluate_goal_reaching(
         chosen = torch.as_tensor(moves == m, device=success.device)
         if bool(chosen.any()):
             result[f"success_{m}_moves"] = success[chosen].mean().item()
+            result[f"goals_{m}_moves"] = float(chosen.sum().item())
     return result

@@ -4,9 +4,10 @@
     python scripts/evaluate_trackers.py --episodes 512 --out /tmp/trackers.json
 
 For each map, ``checkpoints/point/<map>/tracker.pt`` on ``--episodes`` fixed random goals (the tracker's own
-training task: 1–5 grid moves, uniform, seeded) through ``policies.goal_env.evaluate_goal_reaching``.
-``success_<m>_moves`` separates tracking at a plan's scale (its legs are 1–2 moves) from detours round
-walls that only random goals ask for.
+training task: 1–5 grid moves, uniform over those cells, seeded) through
+``policies.goal_env.evaluate_goal_reaching``. ``success_<m>_moves`` (over ``goals_<m>_moves`` goals)
+separates tracking at a plan's scale (its legs are 1–2 moves) from detours round walls that only random
+goals ask for.
 """
 
 from __future__ import annotations
@@ -32,7 +33,8 @@ MAPS = ("four_obstacles", "contour", "apartment")
 def evaluate_map(checkpoint: Path, map_name: str, episodes: int, seed: int) -> dict[str, float]:
     env = from_dict(TrackerConfig, load_checkpoint(checkpoint).config).env
     policy = load_tracker(checkpoint, map_name)
-    return {k: round(v, 4) for k, v in evaluate_goal_reaching(policy, env, episodes, seed=seed).items()}
+    result = evaluate_goal_reaching(policy, env, episodes, seed=seed)
+    return {k: int(v) if k.startswith("goals_") else round(v, 4) for k, v in result.items()}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -280,7 +280,7 @@ def test_chunked_cpu_inference_is_the_one_piece_encode(kind, film_inner, monkeyp
         original = type(enc).freeze
         monkeypatch.setattr(type(enc), "freeze", lambda self, *a: calls.append(1) or original(self, *a))
         chunked = m.encode(obs, delta)
-        assert calls == [1]
+        assert calls == [1] and chunked.is_contiguous()  # row-major for callers, whatever the path
         torch.testing.assert_close(chunked, whole, rtol=1e-6, atol=1e-6)
         if kind == "momo":  # a Δ per row has per-row (λ, β): the one-piece path
             calls.clear()
@@ -316,5 +316,8 @@ def test_encoder_at_one_delta_is_encode_at_that_delta(film_inner):
     with pytest.raises(ValueError, match=r"inputs \[N, 4\]"):
         psi(torch.randn(3, 5))
     ivi = make_representation(ModelConfig(kind="ivi", **SMALL))
-    with torch.no_grad():
-        torch.testing.assert_close(ivi.encoder_at()(obs), ivi.encode(obs))
+    psi_ivi = ivi.encoder_at()  # the default: encode with that Δ, without autograd
+    assert not psi_ivi(obs).requires_grad
+    torch.testing.assert_close(psi_ivi(obs), ivi.encode(obs).detach())
+    with pytest.raises(ValueError, match=r"\[0, 1\]"):
+        make_representation(ModelConfig(kind="ivi_sa", **SMALL)).encoder_at(float("nan"))

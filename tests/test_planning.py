@@ -286,8 +286,10 @@ def test_kdtree_and_torch_backends_agree_with_float64_brute_force(k: int) -> Non
     one_inf[1, 2] = float("-inf")
     with pytest.raises(ValueError, match="NaN or inf"):
         SupportIndex(one_inf)
-    with pytest.raises(ValueError, match="near float overflow"):  # finite entries whose sum overflows
-        SupportIndex(torch.full((3, 4), 3e38))
+    SupportIndex(torch.full((3, 4), 3e38))  # finite, however large: accepted
+    SupportIndex(torch.full((50_000, 4), 60_000.0, dtype=torch.float16))  # its float16 sum would overflow
+    with pytest.raises(ValueError, match="near float overflow"):  # float64 entries whose sum overflows
+        SupportIndex(torch.full((3, 4), 1e308, dtype=torch.float64))
     with pytest.raises(ValueError, match="backend"):
         SupportIndex(support, backend="faiss")
 
@@ -520,3 +522,13 @@ def test_momo_condition_networks_run_once_per_queried_delta() -> None:
     assert len(calls) == 3 and len(planner.planner._encoders) == 2
     planner.plan(s0, sg, 0.1)
     assert len(calls) == 4
+    # new weights: the cached Δ keep the old ones until clear_cache
+    old_plan = planner.plan(s0, sg, 0.1)[1]
+    with torch.no_grad():
+        for p in rep.encoder.parameters():
+            p.mul_(1.5)
+    assert torch.equal(planner.plan(s0, sg, 0.1)[1], old_plan) and len(calls) == 4
+    planner.planner.clear_cache()
+    assert not planner.planner.is_cached(0.1)
+    fresh_plan = planner.plan(s0, sg, 0.1)[1]
+    assert len(calls) == 5 and not torch.allclose(fresh_plan, old_plan)

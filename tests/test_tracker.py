@@ -196,5 +196,6 @@ def test_success_is_broken_down_by_grid_moves_to_the_goal():
     env = make_goal_env(cfg, 200, seed=0)  # the evaluation's own goals: same config, same seed
     td = env.reset()
     counts = np.bincount(env.sampler.moves(td["achieved_goal"].numpy(), td["goal"].numpy()).astype(int))
+    assert [still[f"goals_{m}_moves"] for m in (1, 2, 3)] == counts[1:].tolist()
     overall = sum(counts[m] * by_moves[m] for m in by_moves) / counts.sum()
     assert overall == pytest.approx(still["success"])

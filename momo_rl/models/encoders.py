@@ -45,7 +45,7 @@ class ResidualMLP(nn.Module):
         rows = self.cpu_inference_rows
         if (rows and x.device.type == "cpu" and x.dim() == 2 and x.shape[0] > rows
                 and not torch.is_grad_enabled() and self._shared(scales, shifts)):
-            return self.freeze(scales, shifts)(x)
+            return self.freeze(scales, shifts)(x).contiguous()  # row-major, as for any other input
         # the input layer's output is this call's own temporary: without autograd the trunk may overwrite it
         return self.trunk(self.input(x), scales, shifts, reuse_input=True)
 
@@ -141,7 +141,7 @@ class ResidualMLP(nn.Module):
         return F.linear(x, self.output.weight.to(x.dtype), self.output.bias.to(x.dtype))
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class FrozenBlock:
     """One residual block at a fixed Δ: x ← swish(scale⊙(x + a Wᵀ) + shift), a = swish(x) or, with
     ``inner`` = (λ, β), swish(λ⊙x + β). ``shift`` holds the block's bias c (scale⊙c + β)."""
@@ -152,7 +152,7 @@ class FrozenBlock:
     shift: Tensor
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # tensors have no truth value: compare encoders by identity
 class FrozenEncoder:
     """ψ (ψ_Δ at one Δ) as plain inference weights: ``FrozenEncoder(x)`` for x [N, d_in] → [N, d_out].
 
@@ -166,8 +166,10 @@ class FrozenEncoder:
     tensor through DRAM per op (≈ 35 ms against ≈ 21 ms). The input site's FiLM is folded into the
     input layer (λ⊙(W x + b) + β = (λW) x + (λ⊙b + β)), and the [N, d_out] output is computed
     transposed, Wₒ hᵀ into a [d_out, N] buffer (MKL's [N, 64] × [64, 4] is ≈ 2× slower than
-    [4, 64] × [64, N]), so the result is that buffer's transpose: a column-major view, whose columns
-    the nearest-neighbour search reads as contiguous rows. Off the CPU it runs in one piece.
+    [4, 64] × [64, N]), so the result is that buffer's transpose, a column-major [N, d_out] view: the
+    nearest-neighbour index takes it as it is (its squared norms and distance matmul read the d_out
+    columns as contiguous rows); ``ResidualMLP.forward`` hands callers a row-major copy. Off the CPU it
+    runs in one piece.
     """
 
     w_in: Tensor  # [d_in, w]

@@ -88,9 +88,16 @@ class Representation(nn.Module):
         raise NotImplementedError
 
     def encoder_at(self, delta: Tensor | float | None = None) -> Callable[[Tensor], Tensor]:
-        """ψ at one Δ as a function of the observations [N, obs_dim] alone, for inference: a planner keeps
-        one per queried Δ. Kinds whose Δ-only work is costly (MoMo) do it once, here."""
-        return lambda obs: self.encode(obs, delta)
+        """ψ at one Δ as a function of the observations [N, obs_dim] alone, for inference (no autograd): a
+        planner keeps one per queried Δ. Kinds whose Δ-only work is costly (MoMo) do it once, here."""
+        if delta is not None:
+            check_delta(delta)  # a bad Δ fails here, not at the first call
+
+        def psi(obs: Tensor) -> Tensor:
+            with torch.no_grad():
+                return self.encode(obs, delta)
+
+        return psi
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError

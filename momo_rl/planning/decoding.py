@@ -96,9 +96,9 @@ class SupportIndex:
             raise ValueError(
                 f"support embeddings must have shape [M, d] with M > 0, got {tuple(embeddings.shape)}"
             )
-        # One sum is non-finite iff an entry is NaN or inf, or the entries are so large that it overflows:
-        # a 15 µs check on 50k × 4, against ≈ 0.3 ms for an elementwise isfinite (cold queries pay it).
-        if not bool(torch.isfinite(embeddings.sum())):
+        # A float64 sum is non-finite iff an entry is NaN or inf (float16/32 entries cannot overflow it):
+        # ≈ 35 µs on 50k × 4 against ≈ 0.3 ms for an elementwise isfinite, which a cold query would pay.
+        if not bool(torch.isfinite(embeddings.sum(dtype=torch.float64))):
             finite = bool(torch.isfinite(embeddings).all())
             what = "values near float overflow" if finite else "NaN or inf"
             raise ValueError(f"support embeddings contain {what}: the representation is broken at this Δ")
@@ -212,7 +212,7 @@ class SupportEmbeddings:
                 else:
                     delta = None
                 chunks.append(self.embed(obs, delta))
-            emb = torch.cat(chunks)
+            emb = chunks[0] if len(chunks) == 1 else torch.cat(chunks)  # one chunk: keep its layout
         entry = SupportIndex(emb, self.backend, self.chunk_elements)
         self._cache[key] = entry
         if len(self._cache) > self.cache_size:

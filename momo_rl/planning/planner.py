@@ -164,12 +164,19 @@ class LatentPlanner(nn.Module):
             chunk_elements=self.chunk_elements,
         )
 
+    def clear_cache(self) -> None:
+        """Forget everything computed per Δ (support embeddings, frozen encoders, plan operators).
+
+        They are computed from the representation's weights when a Δ is first queried; after changing
+        those weights (training on, ``load_state_dict``) call this, or plans mix old and new weights."""
+        self._support = self._make_support()
+        self._operators.clear()
+        self._encoders.clear()
+
     def _apply(self, fn: Any, recurse: bool = True) -> LatentPlanner:  # .to(device) invalidates the cache
         super()._apply(fn, recurse)
         if hasattr(self, "_support"):
-            self._support = self._make_support()
-            self._operators.clear()
-            self._encoders.clear()
+            self.clear_cache()
         return self
 
     def encoder_at(self, delta: float) -> Callable[[Tensor], Tensor]:
