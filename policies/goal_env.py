@@ -165,14 +165,17 @@ class GridGoalSampler:
         centers = self.grid_map.cell_centers()[rc[:, 0], rc[:, 1]]
         return centers + rng.uniform(-self.half, self.half, size=(len(cell_ids), 2))
 
+    def _cell_ids(self, xy: np.ndarray) -> np.ndarray:
+        """Free-cell index of each position [n, 2] -> [n] (−1 on an obstacle cell)."""
+        rc = np.clip(self.grid_map.xy_to_cell(xy), 0, np.array(self.grid_map.shape) - 1)
+        return self.cell_index[rc[:, 0], rc[:, 1]]
+
     def moves(self, starts: np.ndarray, goals: np.ndarray) -> np.ndarray:
         """Grid moves from each start's cell to its goal's cell ([n, 2], [n, 2] -> [n]; inf: unreachable)."""
-        shape = np.array(self.grid_map.shape) - 1
-        ids = [self.cell_index[tuple(np.clip(self.grid_map.xy_to_cell(xy), 0, shape).T)]
-               for xy in (starts, goals)]
+        src, dst = self._cell_ids(starts), self._cell_ids(goals)
         out = np.full(len(starts), np.inf)
-        ok = (ids[0] >= 0) & (ids[1] >= 0)
-        out[ok] = self.hops[ids[0][ok], ids[1][ok]]
+        ok = (src >= 0) & (dst >= 0)
+        out[ok] = self.hops[src[ok], dst[ok]]
         return out
 
     def starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
@@ -181,8 +184,7 @@ class GridGoalSampler:
 
     def goals(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """One goal per start ([n, 2] -> [n, 2]); a start in a cell with no candidate keeps its own cell."""
-        rc = np.clip(self.grid_map.xy_to_cell(starts), 0, np.array(self.grid_map.shape) - 1)
-        ids = self.cell_index[rc[:, 0], rc[:, 1]]
+        ids = self._cell_ids(starts)
         goal_ids = ids.copy()
         # uniform draws take the same random numbers as without hidden goals (seeded runs stay the same)
         hide = rng.random(len(ids)) < self.hidden_fraction if self.hidden is not None else None

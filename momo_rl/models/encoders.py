@@ -72,8 +72,8 @@ class ResidualMLP(nn.Module):
             blocks = []
             site = 1
             for inner, outer in zip(self.inner, self.outer):
-                weight_t = (outer.weight @ inner.weight).t()
-                bias = torch.addmv(outer.bias, outer.weight, inner.bias)
+                weight, bias = _block_product(inner, outer)
+                weight_t = weight.t()
                 inner_film = None
                 if sc is not None and self.film_inner:
                     inner_film, site = (sc[site], sh[site]), site + 1
@@ -129,8 +129,7 @@ class ResidualMLP(nn.Module):
 
         x = act(h)
         for inner, outer in zip(self.inner, self.outer):
-            weight = (outer.weight @ inner.weight).to(h.dtype)
-            bias = torch.addmv(outer.bias, outer.weight, inner.bias).to(h.dtype)
+            weight, bias = (t.to(h.dtype) for t in _block_product(inner, outer))
             a = act(x, keep=True) if (film and self.film_inner) else F.silu(x)
             flat, a = x.reshape(-1, self.width), a.reshape(-1, self.width)
             if inplace and x.is_contiguous():  # flat is a view of x: the residual sum overwrites x
@@ -139,6 +138,11 @@ class ResidualMLP(nn.Module):
                 flat = torch.addmm(flat, a, weight.t())  # x + a Wᵀ
             x = act(flat.reshape(x.shape), bias)
         return F.linear(x, self.output.weight.to(x.dtype), self.output.bias.to(x.dtype))
+
+
+def _block_product(inner: nn.Linear, outer: nn.Linear) -> tuple[Tensor, Tensor]:
+    """W = W2 W1 and c = W2 b1 + b2 of a block with no nonlinearity between its two layers."""
+    return outer.weight @ inner.weight, torch.addmv(outer.bias, outer.weight, inner.bias)
 
 
 @dataclass(frozen=True, eq=False)
