@@ -35,6 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from momo_rl.config import git_commit
 from momo_rl.envs.maps import load_map
 from momo_rl.io import atomic_write_json
 from momo_rl.models.config import ModelConfig
@@ -201,6 +202,7 @@ def main() -> None:
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),  # > cores: timings are disturbed
         "gemm_gflops_before_after": [round(gemm_before, 1), round(gemm_gflops(device), 1)],
         "command": "python benchmarks/bench_planning.py " + " ".join(sys.argv[1:]),
+        "git_commit": git_commit(),
     }
     for k, v in result.items():
         print(f"{k}: {v}")
