@@ -277,8 +277,10 @@ def test_kdtree_and_torch_backends_agree_with_float64_brute_force(k: int) -> Non
     assert torch.equal(auto.query(latents[:1], k)[0], ref_idx[:12].reshape(1, 12, k)) and auto._tree is None
     assert torch.equal(auto.query(latents[1:2], k)[0], ref_idx[12:24].reshape(1, 12, k))  # 2nd query: tree
     assert auto._tree is not None
-    large = SupportIndex(support, small_query_elements=100)  # a large first query builds the tree at once
+    large = SupportIndex(support)  # a large first query (600 points) builds the tree at once
     assert torch.equal(large.query(latents, k)[0].reshape(-1, k), ref_idx) and large._tree is not None
+    brute = SupportIndex(support, small_query_points=600)  # ... unless the threshold allows it
+    assert torch.equal(brute.query(latents, k)[0].reshape(-1, k), ref_idx) and brute._tree is None
     assert SupportIndex(torch.randn(100, 12)).backend == "torch"
     with pytest.raises(ValueError, match="NaN or inf"):
         SupportIndex(torch.full((3, 4), float("nan")))

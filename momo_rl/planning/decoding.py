@@ -27,8 +27,10 @@ from torch import Tensor
 # Elements of one [queries, support] distance block; 2**24 float32 = 64 MiB.
 DEFAULT_CHUNK_ELEMENTS = 2**24
 KDTREE_MAX_DIM = 8
-# Below this many query × support distances, brute force beats building a KD-tree.
-SMALL_QUERY_ELEMENTS = 2**22
+# A first query of at most this many points goes brute force: both its cost and a KD-tree's build grow
+# with the support, so the crossover is a number of query points (≈ 150 on 2 cores at 50k and 450k
+# states, d_z = 4: 12 points cost 0.6 / 4.1 ms brute force against a 13 / 114 ms build).
+SMALL_QUERY_POINTS = 64
 Backend = Literal["auto", "torch", "kdtree"]
 BACKENDS = ("auto", "torch", "kdtree")
 
@@ -78,9 +80,9 @@ class SupportIndex:
     """Exact nearest-neighbour search over one set of support embeddings [M, d_z].
 
     ``backend="auto"`` on CPU with d_z ≤ 8 answers the first query by brute force when it is small (at
-    most ``small_query_elements`` query × support distances, e.g. one 12-waypoint plan against 50k
-    states) and builds the KD-tree at the next query or at a large one: a cold single query does not pay
-    ≈ 15 ms of tree building, repeated queries at the same Δ get the tree's ≈ 0.1 ms lookups.
+    most ``small_query_points`` latent points, e.g. one 12-waypoint plan) and builds the KD-tree at the
+    next query or at a large one: a cold single query does not pay ≈ 13 ms (50k states) of tree building,
+    repeated queries at the same Δ get the tree's ≈ 0.1 ms lookups.
     """
 
     def __init__(
@@ -88,7 +90,7 @@ class SupportIndex:
         embeddings: Tensor,
         backend: Backend = "auto",
         chunk_elements: int = DEFAULT_CHUNK_ELEMENTS,
-        small_query_elements: int = SMALL_QUERY_ELEMENTS,
+        small_query_points: int = SMALL_QUERY_POINTS,
     ) -> None:
         if backend not in BACKENDS:
             raise ValueError(f"decoding backend must be one of {BACKENDS}, got {backend!r}")
@@ -102,7 +104,7 @@ class SupportIndex:
             finite = bool(torch.isfinite(embeddings).all())
             what = "values near float overflow" if finite else "NaN or inf"
             raise ValueError(f"support embeddings contain {what}: the representation is broken at this Δ")
-        self.small_query_elements = small_query_elements if backend == "auto" else 0
+        self.small_query_points = small_query_points if backend == "auto" else 0
         if backend == "auto":
             low_dim = embeddings.shape[1] <= KDTREE_MAX_DIM
             backend = "kdtree" if embeddings.device.type == "cpu" and low_dim else "torch"
@@ -120,10 +122,8 @@ class SupportIndex:
         """Indices [..., k] and squared distances [..., k] of the k nearest support rows, nearest first."""
         # The first query at this Δ, if small, goes brute force; a second one means the Δ is in use
         # (or the query is large): then the tree pays for itself.
-        small = self._tree is None and not self._queried
-        small = (
-            small and latents.numel() // max(latents.shape[-1], 1) * len(self) <= self.small_query_elements
-        )
+        points = latents.numel() // max(latents.shape[-1], 1)
+        small = self._tree is None and not self._queried and points <= self.small_query_points
         self._queried = True
         if self.backend == "torch" or small:
             return nearest_neighbours(latents, self.embeddings, k, self.sqnorm, self.chunk_elements)
