@@ -81,8 +81,8 @@ def median_ms(fn: Callable[[], object], device: str, repeats: int, warmup: int =
 def gemm_gflops(device: str) -> float:
     """This machine's speed right now: the encoder's own [8192, 64] × [64, 64] matmul, in GFLOP/s.
 
-    A cold query is ≈ 45 % such matmuls (5 blocks × 50k rows) and ≈ 40 % swish; on a shared VM the rate
-    drifts by ±20 %, so it is recorded beside the timings it explains."""
+    About a third of a cold query is such matmuls (5 blocks × 50k rows; the profiler: 9 of 25 ms, swish
+    8.5); on a shared VM the rate drifts by ±20 %, so it is recorded beside the timings it explains."""
     a = torch.randn(8192, 64, device=device)
     w = torch.randn(64, 64, device=device)
     out = torch.empty(8192, 64, device=device)
@@ -97,7 +97,8 @@ def encode_floor(rep: torch.nn.Module, n_rows: int, device: str) -> Callable[[],
 
     The same kernels on the same shapes as the frozen encoder's chunks and nothing else (no FiLM, no input
     or output layer, no allocation): what these float32 kernels alone cost in a cold query; the FiLM
-    passes and the input and output layers (≈ 2.5 ms) come on top."""
+    passes, the input and output layers and the FiLM generator come on top (``cold_encode_support_ms``
+    minus this: 3.8 ms in the committed run)."""
     enc = rep.encoder
     rows = enc.cpu_inference_rows if device == "cpu" else n_rows
     width, blocks = enc.width, enc.n_blocks

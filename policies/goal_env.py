@@ -143,9 +143,8 @@ class GridGoalSampler:
         self.grid_map = grid_map
         graph = build_graph(grid_map)
         self.cells, self.cell_index = graph.cells, graph.index  # [F, 2], [H, W]
-        hops = graph.distance  # [F, F], inf between disconnected cells
-        self.hops = hops
-        self.candidates = [np.flatnonzero((h >= min_cells) & (h <= max_cells)) for h in hops]
+        self.hops = graph.distance  # [F, F] grid moves, inf between disconnected cells
+        self.candidates = [np.flatnonzero((h >= min_cells) & (h <= max_cells)) for h in self.hops]
         if not any(len(c) for c in self.candidates):
             raise ValueError(f"map {grid_map.name!r} has no free cells {min_cells}..{max_cells} steps apart")
         self.half = max(grid_map.cell_size / 2 - AGENT_RADIUS, 0.0)

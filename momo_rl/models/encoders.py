@@ -77,11 +77,9 @@ class ResidualMLP(nn.Module):
                 inner_film = None
                 if sc is not None and self.film_inner:
                     inner_film, site = (sc[site], sh[site]), site + 1
-                if sc is None:
-                    blocks.append(FrozenBlock(weight_t, inner_film, None, bias))
-                else:
-                    shift = torch.addcmul(sh[site], sc[site], bias)
-                    blocks.append(FrozenBlock(weight_t, inner_film, sc[site], shift))
+                scale = None if sc is None else sc[site]
+                shift = bias if sc is None else torch.addcmul(sh[site], sc[site], bias)
+                blocks.append(FrozenBlock(weight_t, inner_film, scale, shift))
                 site += 1
             # copies, not views of the parameters: a frozen encoder stays what it was if training goes on
             return FrozenEncoder(w_in.t().clone(), b_in.clone(), tuple(blocks), self.output.weight.clone(),

@@ -168,8 +168,7 @@ def gauss_markov_operator(A: Tensor, n: int, c: float) -> tuple[Tensor, Tensor]:
     zero = torch.zeros_like(A)
     rhs: list[Tensor | None] = [None] * len(diag)  # only the first and the last block are nonzero
     rhs[0] = torch.cat([A, zero], dim=-1)
-    last = torch.cat([zero, A.mT], dim=-1)
-    rhs[-1] = torch.cat([A, A.mT], dim=-1) if len(diag) == 1 else last
+    rhs[-1] = torch.cat([A if len(diag) == 1 else zero, A.mT], dim=-1)  # n = 1: both on one block
     sol = _backward_blocks(diag, sub, _forward_blocks(diag, sub, rhs))
     return sol[..., :d], sol[..., d:]
 
