@@ -2,6 +2,7 @@
 
 import dataclasses
 import math
+import threading
 
 import pytest
 import torch
@@ -287,6 +288,42 @@ def test_chunked_cpu_inference_is_the_one_piece_encode(kind, film_inner, monkeyp
             m.encode(obs, torch.rand(50, 1))
             assert calls == []
     assert m.encode(obs, delta).requires_grad and calls in ([], [1])  # with autograd: never frozen
+
+
+def test_frozen_encoder_reuses_its_chunk_buffers_per_thread(monkeypatch):
+    """The CPU chunks' work buffers outlive a call (a fresh pair per call cost ≈ 1 ms of a cold query):
+    results never alias them, a 2-row call keeps them, and another thread gets its own pair."""
+    from momo_rl.models import encoders
+
+    torch.manual_seed(4)
+    m = make_representation(ModelConfig(kind="momo", **SMALL))
+    _perturb_film(m)
+    monkeypatch.setattr(type(m.encoder), "cpu_inference_rows", 16)
+    monkeypatch.setattr(encoders, "_CHUNK_SCRATCH", encoders._ChunkScratch())
+    psi = m.encoder_at(torch.tensor(0.3))
+    obs_a, obs_b = torch.randn(40, 4), torch.randn(40, 4)
+    first = psi(obs_a)
+    kept = first.clone()
+    buffers = encoders._CHUNK_SCRATCH.buffers
+    assert buffers is not None and buffers[0].shape == (16, m.encoder.width)
+    second = psi(obs_b)
+    psi(obs_b[:2])
+    assert encoders._CHUNK_SCRATCH.buffers is buffers  # reused, also after a call smaller than a chunk
+    assert torch.equal(first, kept)  # the first result is its own memory, not the buffers'
+    with torch.no_grad():
+        torch.testing.assert_close(second, m.encode(obs_b, torch.tensor(0.3)), rtol=1e-6, atol=1e-6)
+
+    seen = {}
+
+    def encode_in_thread() -> None:
+        seen["out"] = psi(obs_a)
+        seen["buffers"] = encoders._CHUNK_SCRATCH.buffers
+
+    worker = threading.Thread(target=encode_in_thread)
+    worker.start()
+    worker.join()
+    assert seen["buffers"] is not None and seen["buffers"][0] is not buffers[0]
+    assert torch.equal(seen["out"], kept)
 
 
 @pytest.mark.parametrize("film_inner", [False, True])

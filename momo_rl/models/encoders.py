@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -143,6 +144,26 @@ def _block_product(inner: nn.Linear, outer: nn.Linear) -> tuple[Tensor, Tensor]:
     return outer.weight @ inner.weight, torch.addmv(outer.bias, outer.weight, inner.bias)
 
 
+class _ChunkScratch(threading.local):
+    """The two [rows, width] work buffers of :class:`FrozenEncoder`'s CPU chunks, kept per thread.
+
+    Reused from call to call: fresh 2 MB buffers per call cost ≈ 0.8 ms of a 50k-row encode (pages
+    faulted in again and cache-cold; 100–150 minor faults per call on this VM). One pair per thread,
+    so concurrent encodes in different threads never share them; 2 × rows × width floats stay held.
+    """
+
+    buffers: tuple[Tensor, Tensor] | None = None
+
+    def get(self, rows: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
+        b = self.buffers
+        if b is None or b[0].shape != (rows, width) or b[0].dtype != like.dtype or b[0].device != like.device:
+            b = self.buffers = (like.new_empty(rows, width), like.new_empty(rows, width))
+        return b
+
+
+_CHUNK_SCRATCH = _ChunkScratch()
+
+
 @dataclass(frozen=True, eq=False)
 class FrozenBlock:
     """One residual block at a fixed Δ: x ← swish(scale⊙(x + a Wᵀ) + shift), a = swish(x) or, with
@@ -163,15 +184,15 @@ class FrozenEncoder:
     block products W2 W1, the FiLM shifts): a planner keeps one per queried Δ and encodes both the
     held-out set and every query's endpoints with it.
 
-    How, and why (CPU, 50k rows, width 64, 2 threads): rows go in chunks of ``rows`` (8192) through two
-    reused [rows, width] buffers: the one-piece trunk allocates, faults in and streams a fresh 12.8 MB
-    tensor through DRAM per op (≈ 35 ms against ≈ 21 ms). The input site's FiLM is folded into the
-    input layer (λ⊙(W x + b) + β = (λW) x + (λ⊙b + β)), and the [N, d_out] output is computed
-    transposed, Wₒ hᵀ into a [d_out, N] buffer (MKL's [N, 64] × [64, 4] is ≈ 2× slower than
-    [4, 64] × [64, N]), so the result is that buffer's transpose, a column-major [N, d_out] view: the
-    nearest-neighbour index takes it as it is (its squared norms and distance matmul read the d_out
-    columns as contiguous rows); ``ResidualMLP.forward`` hands callers a row-major copy. Off the CPU it
-    runs in one piece.
+    How, and why (CPU, 50k rows, width 64, 2 threads): rows go in chunks of ``rows`` (8192) through
+    two [rows, width] buffers, the same ones from call to call (per thread, ``_ChunkScratch``): the
+    one-piece trunk allocates, faults in and streams a fresh 12.8 MB tensor through DRAM per op (≈ 35 ms
+    against ≈ 21 ms). The input site's FiLM is folded into the input layer (λ⊙(W x + b) + β =
+    (λW) x + (λ⊙b + β)), and the [N, d_out] output is computed transposed, Wₒ hᵀ into a [d_out, N]
+    buffer (MKL's [N, 64] × [64, 4] is ≈ 2× slower than [4, 64] × [64, N]), so the result is that
+    buffer's transpose, a column-major [N, d_out] view: the nearest-neighbour index takes it as it is
+    (its squared norms and distance matmul read the d_out columns as contiguous rows);
+    ``ResidualMLP.forward`` hands callers a row-major copy. Off the CPU it runs in one piece.
     """
 
     w_in: Tensor  # [d_in, w]
@@ -186,11 +207,14 @@ class FrozenEncoder:
             raise ValueError(f"frozen encoder expects inputs [N, {self.w_in.shape[0]}], got {tuple(x.shape)}")
         with torch.no_grad():
             n_rows = x.shape[0]
-            rows = self.rows if (self.rows and x.device.type == "cpu") else n_rows
-            rows = max(1, min(rows, n_rows))
             width = self.w_in.shape[1]
             out_t = x.new_empty(self.w_out.shape[0], n_rows)
-            h_buf, a_buf = x.new_empty(rows, width), x.new_empty(rows, width)
+            if self.rows and x.device.type == "cpu":
+                rows = self.rows  # full-size buffers whatever n_rows: a 2-row call does not evict them
+                h_buf, a_buf = _CHUNK_SCRATCH.get(rows, width, x)
+            else:
+                rows = max(1, n_rows)
+                h_buf, a_buf = x.new_empty(rows, width), x.new_empty(rows, width)
             for start in range(0, n_rows, rows):
                 chunk = x[start : start + rows]
                 n = chunk.shape[0]
