@@ -292,7 +292,8 @@ def test_chunked_cpu_inference_is_the_one_piece_encode(kind, film_inner, monkeyp
 
 def test_frozen_encoder_reuses_its_chunk_buffers_per_thread(monkeypatch):
     """The CPU chunks' work buffers outlive a call (a fresh pair per call cost ≈ 1 ms of a cold query):
-    results never alias them, a 2-row call keeps them, and another thread gets its own pair."""
+    results never alias them, a 2-row call keeps them, inference mode does not lock them, and another
+    thread gets its own pair."""
     from momo_rl.models import encoders
 
     torch.manual_seed(4)
@@ -302,7 +303,8 @@ def test_frozen_encoder_reuses_its_chunk_buffers_per_thread(monkeypatch):
     monkeypatch.setattr(encoders, "_CHUNK_SCRATCH", encoders._ChunkScratch())
     psi = m.encoder_at(torch.tensor(0.3))
     obs_a, obs_b = torch.randn(40, 4), torch.randn(40, 4)
-    first = psi(obs_a)
+    with torch.inference_mode():  # buffers first made here still serve calls outside inference mode
+        first = psi(obs_a)
     kept = first.clone()
     buffers = encoders._CHUNK_SCRATCH.buffers
     assert buffers is not None and buffers[0].shape == (16, m.encoder.width)

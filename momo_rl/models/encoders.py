@@ -157,7 +157,10 @@ class _ChunkScratch(threading.local):
     def get(self, rows: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
         b = self.buffers
         if b is None or b[0].shape != (rows, width) or b[0].dtype != like.dtype or b[0].device != like.device:
-            b = self.buffers = (like.new_empty(rows, width), like.new_empty(rows, width))
+            # normal tensors even when first made under inference_mode: inference tensors could not be
+            # written in place by a later call outside it
+            with torch.inference_mode(False):
+                b = self.buffers = (like.new_empty(rows, width), like.new_empty(rows, width))
         return b
 
 
