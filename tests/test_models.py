@@ -303,6 +303,8 @@ def test_frozen_encoder_reuses_its_chunk_buffers_per_thread(monkeypatch):
     monkeypatch.setattr(encoders, "_CHUNK_SCRATCH", encoders._ChunkScratch())
     psi = m.encoder_at(torch.tensor(0.3))
     obs_a, obs_b = torch.randn(40, 4), torch.randn(40, 4)
+    psi(obs_a[:3])
+    assert encoders._CHUNK_SCRATCH.buffers[0].shape == (3, m.encoder.width)  # no more than a call needs
     with torch.inference_mode():  # buffers first made here still serve calls outside inference mode
         first = psi(obs_a)
     kept = first.clone()

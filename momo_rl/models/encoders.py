@@ -155,8 +155,10 @@ class _ChunkScratch(threading.local):
     buffers: tuple[Tensor, Tensor] | None = None
 
     def get(self, rows: int, width: int, like: Tensor) -> tuple[Tensor, Tensor]:
+        """Buffers of at least ``rows`` rows (to slice) and ``width`` columns, in ``like``'s dtype, device."""
         b = self.buffers
-        if b is None or b[0].shape != (rows, width) or b[0].dtype != like.dtype or b[0].device != like.device:
+        if (b is None or b[0].shape[0] < rows or b[0].shape[1] != width or b[0].dtype != like.dtype
+                or b[0].device != like.device):
             # normal tensors even when first made under inference_mode: inference tensors could not be
             # written in place by a later call outside it
             with torch.inference_mode(False):
@@ -213,8 +215,8 @@ class FrozenEncoder:
             width = self.w_in.shape[1]
             out_t = x.new_empty(self.w_out.shape[0], n_rows)
             if self.rows and x.device.type == "cpu":
-                rows = self.rows  # full-size buffers whatever n_rows: a 2-row call does not evict them
-                h_buf, a_buf = _CHUNK_SCRATCH.get(rows, width, x)
+                rows = max(1, min(self.rows, n_rows))
+                h_buf, a_buf = _CHUNK_SCRATCH.get(rows, width, x)  # a 2-row call keeps larger ones
             else:
                 rows = max(1, n_rows)
                 h_buf, a_buf = x.new_empty(rows, width), x.new_empty(rows, width)
