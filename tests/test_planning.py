@@ -534,3 +534,65 @@ def test_momo_condition_networks_run_once_per_queried_delta() -> None:
     assert not planner.planner.is_cached(0.1)
     fresh_plan = planner.plan(s0, sg, 0.1)[1]
     assert len(calls) == 5 and not torch.allclose(fresh_plan, old_plan)
+
+
+def test_lru_cache_keeps_the_most_recent_and_rejects_a_bad_size() -> None:
+    from momo_rl.planning.cache import LRUCache
+
+    cache: LRUCache[int, str] = LRUCache(2)
+    made: list[int] = []
+
+    def make(k: int) -> str:
+        made.append(k)
+        return str(k)
+
+    assert [cache.get_or_make(k, lambda k=k: make(k)) for k in (1, 2, 1, 3)] == ["1", "2", "1", "3"]
+    assert made == [1, 2, 3] and 1 in cache and 2 not in cache and len(cache) == 2  # 2 was least recent
+    assert cache.get(2) is None and cache.get(3) == "3"
+    cache.clear()
+    assert len(cache) == 0
+    for bad in (0, -1, 1.5, True):
+        with pytest.raises(ValueError, match="cache_size must be an int >= 1"):
+            LRUCache(bad)  # type: ignore[arg-type]
+
+
+def test_one_planner_serves_many_threads_at_once() -> None:
+    """Concurrent plans on one planner with a tiny cache: every Δ evicts another, from several threads
+    switching as often as the interpreter allows. A bare OrderedDict raised KeyError here (one thread
+    evicting the key another had just found); every plan must equal the same plan made alone."""
+    import sys
+    import threading
+
+    torch.manual_seed(0)
+    rep = LinearMoMo()
+    support_obs, support_delta = make_support(200)
+    planner = MoMoPlanner(rep, support_obs, support_delta, n_waypoints=3, cache_size=1)
+    s0, sg = queries(2)
+    deltas = [0.1, 0.3, 0.5, 0.7, 0.9]
+    expected = {d: planner.plan(s0, sg, d)[0] for d in deltas}
+    errors: list[BaseException] = []
+    wrong: list[float] = []
+
+    def work(seed: int) -> None:
+        rng = np.random.default_rng(seed)
+        try:
+            for _ in range(150):
+                d = deltas[int(rng.integers(len(deltas)))]
+                if not torch.equal(planner.plan(s0, sg, d)[0], expected[d]):
+                    wrong.append(d)
+        except BaseException as e:  # noqa: BLE001 - any failure in a worker fails the test
+            errors.append(e)
+
+    interval = sys.getswitchinterval()
+    sys.setswitchinterval(1e-6)
+    try:
+        threads = [threading.Thread(target=work, args=(i,)) for i in range(6)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+    finally:
+        sys.setswitchinterval(interval)
+    assert not errors, errors[:3]
+    assert not wrong
+    assert len(planner.planner._encoders) <= 1 and len(planner.planner._operators) <= 1

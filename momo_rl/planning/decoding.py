@@ -15,7 +15,6 @@ a query is large enough to pay for building it.
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Callable
 from typing import Literal
 
@@ -23,6 +22,8 @@ import numpy as np
 import torch
 from scipy.spatial import cKDTree
 from torch import Tensor
+
+from momo_rl.planning.cache import LRUCache
 
 # Elements of one [queries, support] distance block; 2**24 float32 = 64 MiB.
 DEFAULT_CHUNK_ELEMENTS = 2**24
@@ -134,10 +135,11 @@ class SupportIndex:
             )
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= len(self):
             raise ValueError(f"k must be an int in [1, {len(self)}] (the support size), got {k!r}")
-        if self._tree is None:
-            self._tree = cKDTree(self.embeddings.detach().cpu().double().numpy(), balanced_tree=False)
+        tree = self._tree
+        if tree is None:  # two threads may both build it: equal trees, the last one kept
+            tree = self._tree = cKDTree(self.embeddings.detach().cpu().double().numpy(), balanced_tree=False)
         flat = latents.detach().reshape(-1, d).cpu().double().numpy()
-        dist, idx = self._tree.query(flat, k=k)
+        dist, idx = tree.query(flat, k=k)
         shape = (*latents.shape[:-1], k)
         idx_t = torch.as_tensor(np.asarray(idx, dtype=np.int64).reshape(shape), device=latents.device)
         dist_t = torch.as_tensor(np.square(dist).reshape(shape), dtype=latents.dtype, device=latents.device)
@@ -171,8 +173,6 @@ class SupportEmbeddings:
             raise ValueError(
                 f"support_delta must have shape [{support_obs.shape[0]}], got {tuple(support_delta.shape)}"
             )
-        if cache_size < 1:
-            raise ValueError(f"cache_size must be >= 1, got {cache_size}")
         if backend not in BACKENDS:
             raise ValueError(f"decoding backend must be one of {BACKENDS}, got {backend!r}")
         self.backend: Backend = backend
@@ -182,7 +182,7 @@ class SupportEmbeddings:
         self.support_delta = support_delta
         self.cache_size = cache_size
         self.batch_size = batch_size
-        self._cache: OrderedDict[float | None, SupportIndex] = OrderedDict()
+        self._cache: LRUCache[float | None, SupportIndex] = LRUCache(cache_size)
 
     def __len__(self) -> int:
         return self.support_obs.shape[0]
@@ -196,10 +196,9 @@ class SupportEmbeddings:
     def get(self, delta: float | None) -> SupportIndex:
         """The search index over the support's embeddings under ``delta`` (None: Δ-independent)."""
         key = _key(delta)
-        hit = self._cache.get(key)
-        if hit is not None:
-            self._cache.move_to_end(key)
-            return hit
+        return self._cache.get_or_make(key, lambda: self._index(key))
+
+    def _index(self, key: float | None) -> SupportIndex:
         with torch.no_grad():
             chunks = []
             for start in range(0, len(self), self.batch_size):
@@ -213,11 +212,7 @@ class SupportEmbeddings:
                     delta = None
                 chunks.append(self.embed(obs, delta))
             emb = chunks[0] if len(chunks) == 1 else torch.cat(chunks)  # one chunk: keep its layout
-        entry = SupportIndex(emb, self.backend, self.chunk_elements)
-        self._cache[key] = entry
-        if len(self._cache) > self.cache_size:
-            self._cache.popitem(last=False)
-        return entry
+        return SupportIndex(emb, self.backend, self.chunk_elements)
 
 
 def _key(delta: float | None) -> float | None:

@@ -19,7 +19,6 @@ Queries are batched; queries that share a Δ share one A_Δ factorisation and on
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 from collections.abc import Callable, Sequence
 from typing import Any
 
@@ -28,6 +27,7 @@ import torch
 from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
+from momo_rl.planning.cache import LRUCache
 from momo_rl.planning.decoding import DEFAULT_CHUNK_ELEMENTS, Backend, SupportEmbeddings, SupportIndex
 from momo_rl.planning.gauss_markov import apply_operator, gauss_markov_operator
 
@@ -83,6 +83,10 @@ class LatentPlanner(nn.Module):
     to the mean of its ``knn`` nearest held-out observations. ``grid_map``: when given, starts and goals
     off the map or inside obstacles are rejected. ``backend``: the exact nearest-neighbour search
     (:class:`~momo_rl.planning.decoding.SupportIndex`).
+
+    One planner may be shared by several threads: its per-Δ caches (frozen encoders, support indices,
+    plan operators) are :class:`~momo_rl.planning.cache.LRUCache` s, and frozen encoders keep their
+    work buffers per thread.
     """
 
     def __init__(
@@ -139,9 +143,9 @@ class LatentPlanner(nn.Module):
         self.backend: Backend = backend
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
-        self._encoders: OrderedDict[float, Callable[[Tensor], Tensor]] = OrderedDict()
+        self._encoders: LRUCache[float, Callable[[Tensor], Tensor]] = LRUCache(cache_size)
         self._support = self._make_support()
-        self._operators: OrderedDict[tuple[float | None, int], tuple[Tensor, Tensor]] = OrderedDict()
+        self._operators: LRUCache[tuple[float | None, int], tuple[Tensor, Tensor]] = LRUCache(cache_size)
 
     # -- which embedding each kind uses ------------------------------------------------------------
     @property
@@ -183,19 +187,14 @@ class LatentPlanner(nn.Module):
         """ψ_Δ at the queried Δ (``representation.encoder_at``, cached per Δ): it embeds the held-out set
         and every query's endpoints, so the condition networks run once per Δ, not once per call."""
         key = float(np.float32(delta))
-        hit = self._encoders.get(key)
-        if hit is not None:
-            self._encoders.move_to_end(key)
-            return hit
+        return self._encoders.get_or_make(key, lambda: self._make_encoder(key))
+
+    def _make_encoder(self, key: float) -> Callable[[Tensor], Tensor]:
         rep = self.representation
         dtype, device = self.support_obs.dtype, self.support_obs.device
         at = getattr(rep, "encoder_at", None)
         delta_t = torch.tensor(key, dtype=dtype, device=device)
-        encoder = at(delta_t) if at is not None else (lambda obs: rep.encode(obs, delta_t))
-        self._encoders[key] = encoder
-        if len(self._encoders) > self.cache_size:
-            self._encoders.popitem(last=False)
-        return encoder
+        return at(delta_t) if at is not None else (lambda obs: rep.encode(obs, delta_t))
 
     def _embed(self, obs: Tensor, delta: Tensor | None) -> Tensor:
         """The support's embedding: under the queried Δ (0-d) through :meth:`encoder_at`, else ``encode``."""
@@ -222,33 +221,27 @@ class LatentPlanner(nn.Module):
         rep = self.representation
         key = float(np.float32(delta)) if (rep.conditioned and delta is not None) else None
         n = self.n_waypoints if n is None else _check_waypoints(n)
-        hit = self._operators.get((key, n))
-        if hit is not None:
-            self._operators.move_to_end((key, n))
-            return hit
+        return self._operators.get_or_make((key, n), lambda: self._make_operator(key, n))
+
+    def _make_operator(self, key: float | None, n: int) -> tuple[Tensor, Tensor]:
+        rep = self.representation
         d = int(rep.latent_dim)
         device, dtype = self.support_obs.device, self.support_obs.dtype
         if rep.plans_by == "interpolation":
             frac = torch.arange(1, n + 1, dtype=dtype, device=device).reshape(n, 1, 1) / (n + 1)
             eye = torch.eye(d, dtype=dtype, device=device)
-            ops = ((1 - frac) * eye, frac * eye)
-        else:
-            with torch.no_grad():
-                # A 0-d Δ: unambiguous under both the [...] and the [..., 1] conventions.
-                A = rep.transition(None if key is None else torch.tensor(key, dtype=dtype, device=device))
-            if A.dim() == 3 and A.shape[0] == 1:
-                A = A[0]
-            if A.shape != (d, d):
-                raise ValueError(
-                    f"representation.transition returned shape {tuple(A.shape)}, expected [{d}, {d}] "
-                    "for one Δ"
-                )
-            P, Q = gauss_markov_operator(A.to(self.solve_dtype), n, float(rep.norm_target))
-            ops = (P.to(dtype), Q.to(dtype))
-        self._operators[(key, n)] = ops
-        if len(self._operators) > self.cache_size:
-            self._operators.popitem(last=False)
-        return ops
+            return (1 - frac) * eye, frac * eye
+        with torch.no_grad():
+            # A 0-d Δ: unambiguous under both the [...] and the [..., 1] conventions.
+            A = rep.transition(None if key is None else torch.tensor(key, dtype=dtype, device=device))
+        if A.dim() == 3 and A.shape[0] == 1:
+            A = A[0]
+        if A.shape != (d, d):
+            raise ValueError(
+                f"representation.transition returned shape {tuple(A.shape)}, expected [{d}, {d}] for one Δ"
+            )
+        P, Q = gauss_markov_operator(A.to(self.solve_dtype), n, float(rep.norm_target))
+        return P.to(dtype), Q.to(dtype)
 
     def forward(
         self, observation: Tensor, goal: Tensor, preference: Tensor, n_waypoints: int | None = None
