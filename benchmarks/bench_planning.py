@@ -27,6 +27,7 @@ import argparse
 import os
 import platform
 import statistics
+import subprocess
 import sys
 import time
 from collections.abc import Callable
@@ -119,6 +120,20 @@ def encode_floor(rep: torch.nn.Module, n_rows: int, device: str) -> Callable[[],
     return kernels
 
 
+def publish(result: dict[str, object], out: str) -> None:
+    """Print ``result`` with the command that ran and the git commit, and write it to ``out`` as JSON."""
+    script = Path(sys.argv[0]).name
+    # tracked files changed since the commit: the numbers are not that commit's, and the JSON says so
+    changed = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=REPO,
+                             capture_output=True, text=True).stdout.strip()
+    result = {**result, "command": f"python benchmarks/{script} " + " ".join(sys.argv[1:]),
+              "git_commit": git_commit(), "git_uncommitted_changes": bool(changed)}
+    for k, v in result.items():
+        print(f"{k}: {v}")
+    atomic_write_json(out, result)
+    print(f"wrote {out}")
+
+
 def support_states(n: int, seed: int, device: str) -> tuple[torch.Tensor, torch.Tensor]:
     grid = load_map("four_obstacles")
     rng = np.random.default_rng(seed)
@@ -202,13 +217,8 @@ def main() -> None:
         "solve_ms_per_waypoint": {k: round(v / int(k), 4) for k, v in solve.items()},
         "load_average_1min_at_end": round(os.getloadavg()[0], 2),  # > cores: timings are disturbed
         "gemm_gflops_before_after": [round(gemm_before, 1), round(gemm_gflops(device), 1)],
-        "command": "python benchmarks/bench_planning.py " + " ".join(sys.argv[1:]),
-        "git_commit": git_commit(),
     }
-    for k, v in result.items():
-        print(f"{k}: {v}")
-    atomic_write_json(args.out, result)
-    print(f"wrote {args.out}")
+    publish(result, args.out)
 
 
 if __name__ == "__main__":

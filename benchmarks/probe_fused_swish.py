@@ -22,10 +22,8 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planning import gemm_gflops, machine, support_states  # noqa: E402
+from bench_planning import gemm_gflops, machine, publish, support_states  # noqa: E402
 
-from momo_rl.config import git_commit  # noqa: E402
-from momo_rl.io import atomic_write_json  # noqa: E402
 from momo_rl.models.config import ModelConfig  # noqa: E402
 from momo_rl.models.encoders import FrozenEncoder  # noqa: E402
 from momo_rl.models.representation import make_representation  # noqa: E402
@@ -131,13 +129,8 @@ def main() -> None:
         "max_abs_difference": max_diff,
         "embedding_scale": round(ref.abs().max().item(), 4),
         "gemm_gflops_before_after": [round(gemm_before, 1), round(gemm_gflops("cpu"), 1)],
-        "command": "python benchmarks/probe_fused_swish.py " + " ".join(sys.argv[1:]),
-        "git_commit": git_commit(),
     }
-    for k, v in result.items():
-        print(f"{k}: {v}")
-    atomic_write_json(args.out, result)
-    print(f"wrote {args.out}")
+    publish(result, args.out)
 
 
 if __name__ == "__main__":
