@@ -18,7 +18,7 @@ class LRUCache(Generic[K, V]):
     raises ``KeyError`` there when one thread evicts the key another just found. Every lookup, insert and
     eviction here holds a lock; building a missing value does not (a ψ_Δ of the held-out set takes
     20 ms), so two threads that miss the same key at once may both build it, and the first one stored
-    is kept and handed to both.
+    is kept and handed to both. None is not a value: ``get`` answers None for a missing key.
     """
 
     def __init__(self, maxsize: int) -> None:
