@@ -22,13 +22,11 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planning import gemm_gflops, machine, publish, support_states  # noqa: E402
+from bench_planning import REPO, gemm_gflops, machine, publish, support_states  # noqa: E402
 
 from momo_rl.models.config import ModelConfig  # noqa: E402
 from momo_rl.models.encoders import FrozenEncoder  # noqa: E402
 from momo_rl.models.representation import make_representation  # noqa: E402
-
-REPO = Path(__file__).resolve().parent.parent
 
 KERNEL = r"""
 #include <torch/extension.h>
@@ -44,8 +42,10 @@ static inline __m512 swish16(__m512 x) {
   return _mm512_mul_ps(x, r);
 }
 
-// h <- swish(scale * h + shift) in place and a <- swish(h), for h, a [rows, w] contiguous, w % 16 == 0
-void film_swish_pair(torch::Tensor h, torch::Tensor scale, torch::Tensor shift, torch::Tensor a) {
+// h <- swish(scale * h + shift) in place and, when with_a, a <- swish(h);
+// h, a [rows, w] contiguous, w % 16 == 0
+void film_swish_pair(torch::Tensor h, torch::Tensor scale, torch::Tensor shift, torch::Tensor a,
+                     bool with_a) {
   const int64_t rows = h.size(0), w = h.size(1);
   float* hp = h.data_ptr<float>();
   float* ap = a.data_ptr<float>();
@@ -58,7 +58,7 @@ void film_swish_pair(torch::Tensor h, torch::Tensor scale, torch::Tensor shift, 
                                      _mm512_loadu_ps(sh + j));
         __m512 y = swish16(pre);
         _mm512_storeu_ps(hp + i * w + j, y);
-        _mm512_storeu_ps(ap + i * w + j, swish16(y));
+        if (with_a) _mm512_storeu_ps(ap + i * w + j, swish16(y));
       }
     }
   });
@@ -77,10 +77,11 @@ def fused_encode(enc: FrozenEncoder, x: torch.Tensor, ext: object, h_buf: torch.
         chunk = x[start : start + rows]
         h, a = h_buf[: chunk.shape[0]], a_buf[: chunk.shape[0]]
         torch.addmm(enc.b_in, chunk, enc.w_in, out=h)
-        ext.film_swish_pair(h, ones, zeros, a)  # h = swish(input pre-activation), a = swish(h)
-        for block in enc.blocks:
+        ext.film_swish_pair(h, ones, zeros, a, True)  # h = swish(input pre-activation), a = swish(h)
+        for i, block in enumerate(enc.blocks):
             h.addmm_(a, block.weight_t)
-            ext.film_swish_pair(h, block.scale, block.shift, a)  # the last a is not needed: one extra swish
+            # a = swish(h) feeds the next block: none after the last (11 swishes, as the library's)
+            ext.film_swish_pair(h, block.scale, block.shift, a, i + 1 < len(enc.blocks))
         torch.addmm(enc.b_out, enc.w_out, h.t(), out=out_t[:, start : start + chunk.shape[0]])
     return out_t.t()
 

@@ -147,9 +147,10 @@ def _block_product(inner: nn.Linear, outer: nn.Linear) -> tuple[Tensor, Tensor]:
 class _ChunkScratch(threading.local):
     """The two [rows, width] work buffers of :class:`FrozenEncoder`'s CPU chunks, kept per thread.
 
-    Reused from call to call: fresh 2 MB buffers per call cost ≈ 0.8 ms of a 50k-row encode (pages
-    faulted in again and cache-cold; 25–150 minor faults per call on this VM). One pair per thread,
-    so concurrent encodes in different threads never share them; 2 × rows × width floats stay held.
+    Reused from call to call: fresh 2 MB buffers per call cost 1.0–1.4 ms of a cold 50k-row query
+    (paired in one process; pages faulted in again and cache-cold, 25–150 minor faults per call on this
+    VM). One pair per thread, so concurrent encodes in different threads never share them;
+    2 × rows × width floats stay held.
     """
 
     buffers: tuple[Tensor, Tensor] | None = None
