@@ -16,7 +16,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 T = TypeVar("T")
@@ -67,22 +67,50 @@ def split_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
 
 def load_config(schema: type[T], files: Sequence[str | Path] = (), overrides: Sequence[str] = ()) -> T:
     """Merge ``schema`` defaults, YAML ``files`` and dotted ``overrides`` into a validated dataclass."""
+    import yaml
+
     cfg = OmegaConf.structured(schema)
     try:
         for f in files:
-            path = Path(f)
-            if not path.exists():
-                raise ConfigError(f"config file not found: {path}")
-            cfg = OmegaConf.merge(cfg, OmegaConf.load(path))
+            cfg = OmegaConf.merge(cfg, _load_yaml(Path(f)))
         if overrides:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
         obj = OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
         raise ConfigError(_describe(e)) from e
+    except yaml.YAMLError as e:  # an override value that is not valid YAML
+        raise ConfigError(f"override is not valid YAML: {' '.join(str(e).split())}") from None
     validate = getattr(obj, "validate", None)
     if callable(validate):
-        validate()
+        try:
+            validate()
+        except ConfigError:
+            raise
+        except ValueError as e:  # a value out of its range: a config error, named by the schema's check
+            raise ConfigError(str(e)) from e
     return obj  # type: ignore[return-value]
+
+
+def _load_yaml(path: Path) -> Any:
+    """One config file as an OmegaConf node; a missing, unreadable or malformed file is a ConfigError."""
+    import yaml
+
+    if not path.exists():
+        raise ConfigError(f"config file not found: {path} (check the --config path)")
+    if path.is_dir():
+        raise ConfigError(f"config path {path} is a directory, not a YAML file (give a .yaml file)")
+    try:
+        node = OmegaConf.load(path)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        problem = getattr(e, "problem", None) or str(e).splitlines()[0]
+        raise ConfigError(f"config file {path} is not valid YAML ({problem} at{where})") from None
+    except (OSError, UnicodeDecodeError) as e:
+        raise ConfigError(f"config file {path} cannot be read: {e}") from None
+    if not isinstance(node, DictConfig):
+        raise ConfigError(f"config file {path} must hold a mapping of keys (key: value), not a list or value")
+    return node
 
 
 def parse_config(schema: type[T], argv: Sequence[str] | None = None) -> T:
@@ -119,3 +147,40 @@ def from_dict(schema: type[T], data: dict[str, Any]) -> T:
     except OmegaConfBaseException as e:
         raise ConfigError(_describe(e)) from e
     return obj  # type: ignore[return-value]
+
+
+# ----------------------------------------------------------------------------- resource limits
+
+
+def available_memory(device: str = "cpu") -> int | None:
+    """Bytes a run may still allocate on ``device`` (CPU: MemAvailable; CUDA: free memory), or None."""
+    if str(device).startswith("cuda"):
+        try:
+            import torch
+
+            free, _total = torch.cuda.mem_get_info(torch.device(device))
+            return int(free)
+        except (ImportError, RuntimeError, AssertionError, ValueError):
+            return None
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return None
+
+
+def _gib(n: float) -> str:
+    return f"{n / 2**30:.1f} GiB" if n >= 2**27 else f"{n / 2**20:.0f} MiB"
+
+
+def check_memory(need_bytes: float, device: str, what: str, key: str) -> None:
+    """Refuse a run whose estimated peak memory ``need_bytes`` exceeds what ``device`` has free.
+
+    ``what`` names the estimate (e.g. ``"the B×B logits"``), ``key`` the config key that sets it."""
+    free = available_memory(device)
+    if free is not None and need_bytes > free:
+        raise ConfigError(f"{key}: {what} need about {_gib(need_bytes)} but {device} has {_gib(free)} "
+                          f"available (lower {key})")

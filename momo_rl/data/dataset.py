@@ -302,10 +302,22 @@ class OfflineDataset:
         return dataclasses.replace(self, td=self.td.to(device), traj=self.traj.to(device))
 
 
+def _make_hint(path: Path) -> str:
+    """The command that makes a dataset at ``path`` (the recipe of its name when there is one)."""
+    from momo_rl.config import CONFIG_DIR
+
+    recipe = CONFIG_DIR / "datasets" / f"{path.name}.yaml"
+    name = recipe.stem if recipe.is_file() else "<map>"
+    command = f"python datasets/generate.py --config configs/datasets/{name}.yaml"
+    return command if path.as_posix() == f"data/{name}" else f"{command} out={path}"
+
+
 def _read_meta(path: Path) -> dict[str, Any]:
     meta_file = path / META_FILE
+    if not path.exists():
+        raise DatasetError(f"no dataset directory at {path} (make it with: {_make_hint(path)})")
     if not path.is_dir():
-        raise DatasetError(f"no dataset directory at {path}")
+        raise DatasetError(f"{path} is a file, not a dataset directory (give the folder holding meta.json)")
     if not meta_file.is_file():
         raise DatasetError(f"dataset metadata missing: {meta_file}")
     try:
@@ -356,6 +368,43 @@ def _load_table(directory: Path, files: dict[str, dict[str, Any]], part: str) ->
     return td
 
 
+def _check_values(split_dir: Path, td: TensorDictBase, traj: TensorDictBase, full: bool) -> None:
+    """Values, not only hashes: a dataset whose hashes were rewritten to match bad data is still refused.
+
+    Always (per trajectory, cheap): the trajectory table's keys, its lengths tiling the steps, finite CVaR
+    and Δ in [0, 1]. With ``full``, per step: every float array finite, costs >= 0, Δ in [0, 1]."""
+    def bad(what: str) -> DatasetError:
+        return DatasetError(f"{split_dir}: {what} (the dataset is corrupt; regenerate it)")
+
+    missing = [k for k in ("start", "length", "cvar", "delta") if k not in traj.keys()]
+    missing += [_key_name(k) for k in (*REQUIRED_KEYS, "delta") if k not in td.keys(include_nested=True)]
+    if missing:
+        raise bad(f"arrays {missing} missing")
+    start, length = traj["start"], traj["length"]
+    tiled = int(length.sum()) == len(td) and torch.equal(start, length.cumsum(0) - length)
+    if (length < 1).any() or not tiled:
+        raise bad(f"trajectory starts and lengths do not tile its {len(td)} steps")
+    for key in ("cvar", "delta"):
+        if not torch.isfinite(traj[key]).all():
+            raise bad(f"trajectory {key} holds NaN or inf")
+    if not ((traj["delta"] >= 0) & (traj["delta"] <= 1)).all():
+        raise bad("trajectory Δ outside [0, 1]")
+    if not full:
+        return
+    for key, t in td.items(include_nested=True, leaves_only=True):
+        if t.is_floating_point() and not torch.isfinite(t).all():
+            raise bad(f"{_key_name(key)} holds NaN or inf")
+    if (td[COST] < 0).any():
+        raise bad("next.cost holds negative costs")
+    delta = td["delta"]
+    if not ((delta >= 0) & (delta <= 1)).all():
+        raise bad("Δ outside [0, 1]")
+    if not torch.equal(delta.reshape(-1), torch.repeat_interleave(traj["delta"], length)):
+        raise bad("per-step Δ differs from its trajectory's Δ")
+    if not torch.equal(td[EPISODE], torch.repeat_interleave(torch.arange(len(length)), length)):
+        raise bad("episode ids do not match the trajectory table")
+
+
 def load_dataset(
     path: str | os.PathLike, split: str = "train", device: str | torch.device = "cpu", verify: bool = True
 ) -> OfflineDataset:
@@ -365,8 +414,9 @@ def load_dataset(
     files); another device gets a copy. The folders are also plain ``td.memmap`` dumps, so
     ``TensorDict.load_memmap(path / split / "steps")`` opens them the TorchRL way (writable). File sizes,
     shapes and dtypes are always checked against meta.json; ``verify`` also re-hashes every array file
-    (about a second per GB) and checks that Δ lies in [0, 1]. Problems raise :class:`DatasetError`
-    naming the file.
+    (about a second per GB) and checks every step's values (finite, costs >= 0, Δ in [0, 1] and equal to
+    its trajectory's); the trajectory table is always checked (lengths tile the steps, finite CVaR, Δ in
+    [0, 1]). Problems raise :class:`DatasetError` naming the file.
     """
     if split not in SPLITS:
         raise ValueError(f"split must be one of {SPLITS}, got {split!r}")
@@ -384,10 +434,7 @@ def load_dataset(
         raise DatasetError(f"{path / META_FILE}: the {split} content hash does not match its file table")
     td = _load_table(split_dir, files, "steps")
     traj = _load_table(split_dir, files, "traj")
-    if verify:
-        delta = td["delta"]
-        if not ((delta >= 0) & (delta <= 1)).all():
-            raise DatasetError(f"{split_dir / 'steps' / 'delta.memmap'}: Δ outside [0, 1] or NaN")
+    _check_values(split_dir, td, traj, full=verify)
     dataset = OfflineDataset(td=td, traj=traj, meta=meta, scaler=scaler, content_hash=content_hash,
                              split=split, path=path)
     return dataset if torch.device(device) == torch.device("cpu") else dataset.to(device)
