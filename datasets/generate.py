@@ -20,20 +20,20 @@ import json
 import platform
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
 
 import torch
+import yaml
 from tqdm import tqdm
 
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
-from momo_rl.config import parse_config, to_dict
+from momo_rl.config import parse_config, split_argv, to_dict
 from momo_rl.data.dataset import load_dataset, write_dataset
 from momo_rl.data.scaler import DeltaScaler
-from momo_rl.envs import ENV_IDS
-from momo_rl.envs.maps import load_map, map_path
+from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
 from momo_rl.io import ExistsError
-from policies.collect import CollectConfig, collect
+from policies.collect import CollectConfig
 
 
 @dataclass
@@ -91,38 +91,29 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     out = Path(cfg.out)
     if out.exists() and not cfg.overwrite:
         raise ExistsError(f"{out} already exists; pass overwrite=true to replace it")
-    grid_map = load_map(cfg.map)  # fails early on an unknown or malformed map
+    spec = spec_for_map(cfg.map)  # fails early on an unknown environment or a malformed map
     scaler = fitted_scaler(cfg.scaler_from, cfg.alpha) if cfg.scaler_from else cfg.scaler
     torch.set_num_threads(1)  # the collector is numpy/MuJoCo; keep torch from competing for the cores
 
     t0 = time.perf_counter()
     with tqdm(
         total=cfg.collect.n_trajectories,
-        desc=f"collect {grid_map.name}",
+        desc=f"collect {spec.name}",
         unit="traj",
         disable=not show_progress,
         file=sys.stderr,
     ) as bar:
-        transitions, risk_level, stats = collect(
-            grid_map, cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update
+        transitions, risk_level, stats = spec.collect(
+            cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update
         )
     collect_s = time.perf_counter() - t0
     if stats.trajectories < 2:
         raise RuntimeError(f"only {stats.trajectories} trajectories reached their goal; nothing written")
     metadata = {
-        "env": env_id_of(grid_map.name),
-        "map": grid_map.name,
-        "map_file": str(map_path(cfg.map)),
-        "map_spec": {
-            "cell_size": grid_map.cell_size,
-            "theta": grid_map.theta,
-            "cost": grid_map.cost,
-            "shape": list(grid_map.shape),
-        },
-        "theta": grid_map.theta,
+        "env": spec.gym_id or env_id_of(spec.name),
+        "env_spec": spec.name,  # momo_rl.envs.get(name) / spec_for_map(map_file) finds the environment
+        **spec.dataset_metadata(cfg.collect),  # map (or world) facts, risk levels and what they mean
         "seeds": {"collection": cfg.seed, "split": cfg.seed},
-        "risk_weights": [float(w) for w in cfg.collect.risk_weights],
-        "risk_level_meaning": "index into risk_weights (w_Δ of the grid Q-iteration reward)",
         "generator": to_dict(cfg),
         "collection": {
             "physics_steps": stats.steps,
@@ -159,9 +150,35 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     return path
 
 
+def config_schema(spec: EnvSpec) -> type[GenerateConfig]:
+    """GenerateConfig with ``collect`` typed as the spec's collector config (Point: CollectConfig)."""
+    collect_type = type(spec.make_collect_config())
+    if collect_type is CollectConfig:
+        return GenerateConfig
+    collect_field = ("collect", collect_type, field(default_factory=collect_type))
+    return make_dataclass(f"GenerateConfig_{spec.name}", [collect_field], bases=(GenerateConfig,))
+
+
+def env_of_argv(argv: list[str]) -> str:
+    """The ``map`` named by ``--config`` files and ``key=value`` overrides (later wins), before parsing."""
+    name = GenerateConfig.map
+    if "-h" in argv or "--help" in argv:
+        return name  # parse_config prints the help
+    files, overrides = split_argv(argv)
+    for f in files:
+        data = yaml.safe_load(Path(f).read_text()) if Path(f).is_file() else None
+        if isinstance(data, dict) and data.get("map") is not None:
+            name = str(data["map"])
+    for o in overrides:
+        if o.startswith("map="):
+            name = o.split("=", 1)[1]
+    return name
+
+
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
     try:
-        generate(parse_config(GenerateConfig, argv))
+        generate(parse_config(config_schema(spec_for_map(env_of_argv(argv))), argv))
     except (ValueError, FileNotFoundError, FileExistsError) as e:  # bad input: say why, write nothing
         print(f"error: {e}", file=sys.stderr)
         return 2

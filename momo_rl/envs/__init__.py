@@ -1,13 +1,16 @@
-"""Maps, costs and the Point environment; importing this package registers the Gymnasium ids
+"""Maps, costs and the environments; importing this package registers the Gymnasium ids
 
 ``momo_rl/PointFourObstacles-v0``, ``momo_rl/PointContour-v0`` and ``momo_rl/PointApartment-v0``.
 Without importing it first, ``gymnasium.make("momo_rl.envs:momo_rl/PointContour-v0")`` imports it.
+It also registers one :class:`~momo_rl.envs.base.EnvSpec` per environment (``registered()``, ``get(name)``,
+``spec_for_map(name_or_path)``; docs/environments.md).
 """
 
 from __future__ import annotations
 
 import gymnasium
 
+from momo_rl.envs.base import EnvSpec, get, point_spec, register, registered, spec_for_map
 from momo_rl.envs.costs import obstacle_distance, risk_cost
 from momo_rl.envs.maps import GaussianField, GridMap, available_maps, load_map
 from momo_rl.envs.point import PointEnv, make_point_env
@@ -21,15 +24,22 @@ ENV_IDS = {
 for _env_id, _map in ENV_IDS.items():
     if _env_id not in gymnasium.registry:
         gymnasium.register(id=_env_id, entry_point="momo_rl.envs.point:PointEnv", kwargs={"map_name": _map})
+    register(point_spec(load_map(_map), gym_id=_env_id), overwrite=True)
 
 __all__ = [
     "ENV_IDS",
+    "EnvSpec",
     "GaussianField",
     "GridMap",
     "PointEnv",
     "available_maps",
+    "get",
     "load_map",
     "make_point_env",
     "obstacle_distance",
+    "point_spec",
+    "register",
+    "registered",
     "risk_cost",
+    "spec_for_map",
 ]
