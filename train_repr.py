@@ -26,6 +26,7 @@ import os
 import random
 import shutil
 import signal
+import sys
 import threading
 import time
 from dataclasses import dataclass, field
@@ -49,10 +50,18 @@ from momo_rl.checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from momo_rl.config import REPO_ROOT, parse_config, to_dict
+from momo_rl.cli_errors import run_cli
+from momo_rl.config import REPO_ROOT, ConfigError, check_memory, parse_config, to_dict
 from momo_rl.data.dataset import OfflineDataset, load_dataset
 from momo_rl.data.sampler import PairSampler, VIPSampler
-from momo_rl.io import ExistsError, atomic_write_json
+from momo_rl.io import (
+    ExistsError,
+    atomic_write_json,
+    check_output_path,
+    check_overwrite,
+    hold_lock,
+    mark_output,
+)
 from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
 from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
 
@@ -102,6 +111,8 @@ class Config:
                 raise ValueError(f"{name} must be positive, got {getattr(self, name)}")
         if not 0 < self.gamma < 1:
             raise ValueError(f"gamma must be in (0, 1), got {self.gamma}")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.loss.negatives_group and self.batch_size % self.loss.negatives_group:
             raise ValueError(f"batch_size {self.batch_size} is not a multiple of loss.negatives_group")
         if self.wandb_mode not in ("offline", "online"):
@@ -114,6 +125,8 @@ RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "flush_de
                   "wandb_project", "wandb_mode",
                   "verify_dataset", "out_dir", "dataset")
 METRICS = ("step", "loss", "accuracy", "l2", "multiplier", "steps_per_s", "elapsed_s")
+# What train_repr writes in a run directory (overwrite=true deletes only these; see momo_rl.io)
+RUN_FILES = ("config.json", "metrics.csv", "checkpoints/*", "wandb/*")
 
 
 def resolve_run_dir(cfg: Config) -> Path:
@@ -124,17 +137,51 @@ def resolve_run_dir(cfg: Config) -> Path:
 
 def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
     """Refuse to clobber a run; return the checkpoint to resume from (None: start fresh)."""
+    check_output_path(run_dir)  # not a file, `.` or a parent of the working directory
     if run_dir.exists() and any(run_dir.iterdir()):
         if cfg.resume:
             return latest_checkpoint(run_dir)
         if not cfg.overwrite:
             raise ExistsError(f"{run_dir} already holds a run: pass resume=true to continue it or "
                               f"overwrite=true to replace it")
-        if not (run_dir / "config.json").exists() and not (run_dir / "checkpoints").exists():
-            raise ExistsError(f"{run_dir} is not a train_repr run directory; refusing to delete it")
+        check_overwrite(run_dir, True, "train_repr", owns=RUN_FILES, legacy=("config.json", "checkpoints"))
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    mark_output(run_dir, "train_repr")
     return None
+
+
+def check_batch_fits(cfg: Config, dataset: OfflineDataset) -> None:
+    """Refuse, before any directory is made, a batch the data cannot fill or the memory cannot hold."""
+    n, kind = len(dataset), cfg.model.kind
+    anchors = n if cfg.include_zero or kind == "vip_sa" else n - dataset.num_trajectories
+    if cfg.batch_size > anchors:
+        raise ConfigError(f"batch_size={cfg.batch_size} exceeds the {anchors} anchor transitions of "
+                          f"{cfg.dataset} (set batch_size <= {anchors})")
+    group = cfg.loss.negatives_group or cfg.batch_size
+    if kind == "momo":  # every future is encoded under every anchor's Δ: B·K encoder passes kept for backward
+        per_pair = 4 * (cfg.model.width * (2 * cfg.model.n_blocks + 2) + 4 * cfg.model.latent_dim)
+        per_pair //= 2 if cfg.loss.bf16 else 1
+    elif kind in ("ivi", "ivi_sa"):
+        per_pair = 4 * 6  # the B×K logits, their softmaxes and gradients (row and column)
+    else:
+        return
+    check_memory(cfg.batch_size * group * per_pair, cfg.device,
+                 f"the {cfg.batch_size}×{group} pairs of the {kind} loss", "batch_size")
+
+
+def _one_writer(train):
+    """Run ``train(cfg, ...)`` holding the run directory's lock: a second writer is refused at once."""
+
+    def locked(cfg: Config, *args, **kwargs) -> Path:
+        cfg.validate()
+        if int(os.environ.get("RANK", "0")) != 0:  # distributed ranks other than 0 write no run directory
+            return train(cfg, *args, **kwargs)
+        with hold_lock(resolve_run_dir(cfg)):
+            return train(cfg, *args, **kwargs)
+
+    locked.__doc__, locked.__name__ = train.__doc__, train.__name__
+    return locked
 
 
 def seed_everything(seed: int) -> None:
@@ -203,6 +250,7 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
+@_one_writer
 def main(cfg: Config, stop_after: int | None = None) -> Path:
     """Train and return the run directory. ``stop_after`` ends this call after that many steps without a
     final checkpoint, as if the process had been killed (used by the resume test)."""
@@ -215,6 +263,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
 
     # ---- data
     dataset = load_dataset(cfg.dataset, "train", verify=cfg.verify_dataset)
+    check_batch_fits(cfg, dataset)
     obs_dim = int(dataset.td["observation"].shape[-1])
     if cfg.model.obs_dim != obs_dim:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, obs_dim=obs_dim))
@@ -349,7 +398,4 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
 
 
 if __name__ == "__main__":
-    try:
-        main(parse_config(Config))
-    except (ExistsError, CheckpointError) as e:
-        raise SystemExit(f"error: {e}") from None
+    sys.exit(run_cli(lambda argv: main(parse_config(Config, argv))))
