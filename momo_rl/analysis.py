@@ -252,7 +252,8 @@ def plot_analysis(result: DeformationAnalysis, path: str | Path, title: str = ""
         fig.colorbar(image, ax=ax, fraction=0.046)
     ax = axes[1, 0]
     ax.plot(deltas, result.film_norm_by_delta, "o-", color="tab:blue", label="‖FiLM output‖₂")
-    ax.set(xlabel="Δ", ylabel="‖FiLM output‖₂ (λ − 1, β)", title="Conditioning norms over Δ")
+    ax.set(xlabel="Δ", title="Conditioning norms over Δ")
+    ax.set_ylabel("‖FiLM output‖₂ (λ − 1, β)", color="tab:blue")
     twin = ax.twinx()
     twin.plot(deltas, result.transition_fro_by_delta, "s--", color="tab:red", label="‖A_Δ‖_F")
     twin.set_ylabel("‖A_Δ‖_F", color="tab:red")

@@ -62,7 +62,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {e}", file=sys.stderr)
         return 2
     result.protocol.update(checkpoint=args.checkpoint, dataset=args.dataset, split=args.split,
-                           dataset_hash=data.content_hash, git_commit=git_commit(),
+                           split_content_hash=data.content_hash, git_commit=git_commit(),
                            seconds=round(time.perf_counter() - start, 2))
     flags = argv if argv is not None else sys.argv[1:]
     command = " ".join(["python scripts/analyze.py", *flags])
