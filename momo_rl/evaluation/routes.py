@@ -123,7 +123,8 @@ def sample_route_queries(families: list[RouteFamily], clearance: Any, seed: int 
 
 
 def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, bx, by = a[..., 0] - o[..., 0], a[..., 1] - o[..., 1], b[..., 0] - o[..., 0], b[..., 1] - o[..., 1]
+    ax, ay = a[..., 0] - o[..., 0], a[..., 1] - o[..., 1]
+    bx, by = b[..., 0] - o[..., 0], b[..., 1] - o[..., 1]
     return ax * by - ay * bx
 
 
