@@ -8,8 +8,14 @@ K agents act in one batched env (``policies/goal_env.py``); a TorchRL ``Collecto
 Every ``eval_every`` frames the deterministic policy is scored on a fixed set of random goals (success =
 within ``env.success_radius`` within ``env.max_steps`` steps). The run directory gets ``metrics.csv``
 (always), wandb offline logs (``wandb=true``), ``checkpoints/step_*.pt`` (full training state, atomic,
-config inside; ``resume=true`` continues from the latest, replay buffer included), and ``tracker.pt``, the
-final deterministic policy that ``evaluate --closed-loop`` loads.
+config inside), ``replay/step_*`` (the replay buffer at that checkpoint) and ``tracker.pt``, the final
+deterministic policy that ``evaluate --closed-loop`` loads.
+
+``resume=true`` continues from the latest checkpoint whose replay buffer was saved, and ends bitwise
+where the uninterrupted run at the same seed ends: a checkpoint holds the networks, optimisers, every RNG
+(python, numpy, torch, the env's goal sampler), the MuJoCo state, the env's goals and counters, the
+collector's frame count and carried step, and the replay buffer. A second writer of the same ``out`` is
+refused at once; ``overwrite=true`` replaces only a directory this script made.
 """
 
 from __future__ import annotations
@@ -22,34 +28,24 @@ import shutil
 import sys
 import time
 from pathlib import Path
+from typing import Any
 
-import numpy as np
-import torch
-from torchrl.collectors import Collector
-from tqdm import tqdm
-
-from momo_rl.checkpoint import (
-    capture_rng_state,
-    check_compatible,
-    checkpoint_path,
-    latest_checkpoint,
-    load_checkpoint,
-    prune_checkpoints,
-    restore_rng_state,
-    save_checkpoint,
+from momo_rl.cli_errors import UserError, run_cli
+from momo_rl.config import check_memory, parse_config, to_dict
+from momo_rl.io import (
+    ExistsError,
+    atomic_directory,
+    atomic_write_json,
+    check_output_path,
+    check_overwrite,
+    hold_lock,
+    mark_output,
 )
-from momo_rl.config import parse_config, to_dict
-from momo_rl.io import ExistsError, atomic_directory, atomic_write_json
-from policies.goal_env import evaluate_goal_reaching, make_goal_env
-from policies.sac import (
-    TRACKER_KIND,
-    DeterministicPolicy,
-    SACAgent,
-    TrackerConfig,
-    make_her_buffer,
-    prepare_for_replay,
-)
+from policies.tracker_config import TrackerConfig
 
+PROGRAM = "train_tracker"
+# What train_tracker writes in its run directory (overwrite=true deletes only these)
+RUN_FILES = ("metrics.csv", "checkpoints/*", "replay/*", "tracker.pt", "summary.json", "wandb/*")
 # Keys a replay transition needs (the rest of the collector output is dropped to save memory).
 REPLAY_KEYS = ["observation", "goal", "achieved_goal", "action",
                *[("next", k) for k in ("observation", "goal", "achieved_goal", "reward", "done", "terminated",
@@ -57,20 +53,25 @@ REPLAY_KEYS = ["observation", "goal", "achieved_goal", "action",
 # Settings that may change when a run is resumed: they do not change what is being learnt.
 RESUMABLE = ["steps", "resume", "overwrite", "wandb", "device", "threads", "out", "eval_every",
              "eval_episodes", "checkpoint_every", "keep_checkpoints", "log_every", "target_success",
-             "save_replay"]
+             "save_replay", "progress"]
 CSV_FIELDS = ["frames", "updates", "wall_s", "loss_actor", "loss_qvalue", "alpha", "entropy", "train_success",
               "eval_success", "eval_steps", "eval_final_distance"]
+REPLAY_BYTES_PER_FRAME = 1400  # measured ~1.3 kB per stored transition (Point, float32)
 
 
 class CsvLog:
-    """One row per log event in ``metrics.csv``, appended across resumes; optional wandb mirror."""
+    """One row per log event in ``metrics.csv``, appended across resumes (rows after ``upto`` frames,
+    logged by a killed run after its last checkpoint, are dropped); optional wandb mirror."""
 
-    def __init__(self, path: Path, use_wandb: bool, cfg: TrackerConfig) -> None:
-        new = not path.exists()
-        self.file = path.open("a", newline="")
+    def __init__(self, path: Path, use_wandb: bool, cfg: TrackerConfig, upto: int | None = None) -> None:
+        rows = []
+        if path.exists() and upto is not None:
+            with path.open() as f:
+                rows = [r for r in csv.DictReader(f) if int(r["frames"]) <= upto]
+        self.file = path.open("w", newline="")
         self.writer = csv.DictWriter(self.file, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        if new:
-            self.writer.writeheader()
+        self.writer.writeheader()
+        self.writer.writerows(rows)
         self.wandb = None
         if use_wandb:
             import wandb
@@ -90,117 +91,253 @@ class CsvLog:
             self.wandb.finish()
 
 
-def main(argv: list[str] | None = None) -> dict[str, float]:
-    cfg = parse_config(TrackerConfig, argv)
-    torch.set_num_threads(cfg.threads)
-    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
-    device = torch.device(cfg.device)
-    out = Path(cfg.out)
+def replay_dir(out: Path, step: int) -> Path:
+    return out / "replay" / f"step_{step:09d}"
 
-    # -- the run directory: resume from it, replace it, or refuse ------------------------------------
-    resume_from = latest_checkpoint(out) if cfg.resume and out.exists() else None
+
+def resume_point(out: Path, cfg: TrackerConfig) -> Path | None:
+    """The checkpoint to resume from: the latest whose replay buffer is on disk (a kill between writing
+    the buffer and the checkpoint leaves them out of step), else the latest; None: start fresh."""
+    from momo_rl.checkpoint import list_checkpoints
+
+    found = list_checkpoints(out) if cfg.resume and out.is_dir() else []
+    for step, path in reversed(found):
+        if not cfg.save_replay or replay_dir(out, step).is_dir():
+            return path
+    return found[-1][1] if found else None
+
+
+def prepare_out(out: Path, cfg: TrackerConfig) -> Path | None:
+    """Resume from, replace, or refuse the run directory (before any work); the checkpoint to resume."""
+    check_output_path(out)
+    resume_from = resume_point(out, cfg)
     if resume_from is None and out.exists() and any(out.iterdir()):
         if not cfg.overwrite:
-            raise ExistsError(f"{out} already exists: pass resume=true to continue it or overwrite=true")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
+            raise ExistsError(f"{out} already holds a run (pass resume=true to continue it or overwrite=true "
+                              f"to replace it)")
+        check_overwrite(out, True, PROGRAM, owns=RUN_FILES, legacy=("checkpoints", "tracker.pt"))
+    return resume_from
 
-    random.seed(cfg.seed)
-    np.random.seed(cfg.seed)  # noqa: NPY002 (seeds the legacy global state, which checkpoints capture)
-    torch.manual_seed(cfg.seed)
 
-    # -- env, agent, replay ---------------------------------------------------------------------------
-    env = make_goal_env(cfg.env, cfg.num_envs, seed=cfg.seed, device=device)
-    agent = SACAgent(env.obs_dim, env.action_dim, cfg.env.goal_index, cfg.sac, device=device)
-    buffer = make_her_buffer(cfg.sac, cfg.env.success_radius, device=device)
-    eval_cfg = dataclasses.replace(cfg.env, chain_goals=False)
-    dims = {"obs_dim": env.obs_dim, "action_dim": env.action_dim, "goal_dim": env.goal_dim}
+def check_resources(cfg: TrackerConfig) -> None:
+    stored = min(cfg.sac.buffer_size, cfg.steps)
+    check_memory(stored * REPLAY_BYTES_PER_FRAME, cfg.device, f"the replay buffer's {stored} frames",
+                 "sac.buffer_size")
 
-    frames, updates = 0, 0
+
+def main(argv: list[str] | None = None) -> dict[str, float]:
+    """Train (or resume) a tracker as the command line says; returns the final summary."""
+    cfg = parse_config(TrackerConfig, argv)
+    check_resources(cfg)
+    out = Path(cfg.out)
+    check_output_path(out)
+    with hold_lock(out):  # a second writer is refused here, at once
+        resume_from = prepare_out(out, cfg)  # before the heavy imports: a refused run costs nothing
+        return train(cfg, out, resume_from)
+
+
+def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, float]:
+    import torch
+
+    from momo_rl.checkpoint import check_compatible, load_checkpoint
+
+    if cfg.threads:
+        torch.set_num_threads(cfg.threads)
+    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
+    ckpt = None
     if resume_from is not None:
-        ckpt = load_checkpoint(resume_from, map_location=device)
+        ckpt = load_checkpoint(resume_from, map_location=cfg.device)
+        from policies.sac import TRACKER_KIND
+
         check_compatible(ckpt, kind=TRACKER_KIND, config=to_dict(cfg), may_differ=RESUMABLE)
-        agent.load_state_dict(ckpt.state["agent"])
-        agent.load_optimizer_state(ckpt.state["optim"])
-        frames, updates = ckpt.step, int(ckpt.extra["updates"])
-        if (out / "replay").exists():
-            buffer.loads(out / "replay")
-        restore_rng_state(ckpt.rng)
-        env.set_seed(cfg.seed + frames)
-        print(f"resumed {resume_from} at {frames} frames ({len(buffer)} in replay)", file=sys.stderr)
+        if ckpt.step >= cfg.steps:
+            raise UserError(f"{resume_from} is already at {ckpt.step} >= steps={cfg.steps} frames",
+                            f"raise steps above {ckpt.step} to train on")
+    run = TrackerRun(cfg, out)  # builds the env first: a bad map fails before the directory exists
+    if ckpt is None:
+        if out.exists():
+            shutil.rmtree(out)  # prepare_out allowed it: this program's own run
+        out.mkdir(parents=True, exist_ok=True)
+        mark_output(out, PROGRAM)
+    else:
+        run.restore(ckpt, resume_from)
+    return run.loop()
 
-    def save(step: int, last_eval: dict[str, float]) -> None:
-        extra = {"dims": dims, "updates": updates, "eval": last_eval}
-        if cfg.save_replay:
-            with atomic_directory(out / "replay", overwrite=True) as tmp:
-                buffer.dumps(tmp)
-        save_checkpoint(checkpoint_path(out, step), kind=TRACKER_KIND, step=step, config=to_dict(cfg),
-                        state={"agent": agent, "actor": agent.actor, "optim": agent.optimizer_state()},
-                        rng=capture_rng_state(), extra=extra)
+
+class TrackerRun:
+    """The live training state (env, agent, replay, collector, counters) and its save / restore."""
+
+    def __init__(self, cfg: TrackerConfig, out: Path) -> None:
+        import numpy as np
+        import torch
+        from torchrl.collectors import Collector
+
+        from policies.goal_env import make_goal_env
+        from policies.sac import SACAgent, make_her_buffer
+
+        self.cfg, self.out, self.device = cfg, out, torch.device(cfg.device)
+        random.seed(cfg.seed)
+        np.random.seed(cfg.seed)  # noqa: NPY002 (seeds the legacy global state, which checkpoints capture)
+        torch.manual_seed(cfg.seed)
+        self.env = make_goal_env(cfg.env, cfg.num_envs, seed=cfg.seed, device=self.device)
+        self.agent = SACAgent(self.env.obs_dim, self.env.action_dim, cfg.env.goal_index, cfg.sac,
+                              device=self.device)
+        self.buffer = make_her_buffer(cfg.sac, cfg.env.success_radius, device=self.device)
+        self.dims = {"obs_dim": self.env.obs_dim, "action_dim": self.env.action_dim,
+                     "goal_dim": self.env.goal_dim}
+        # the same collector whether fresh or resumed: a resumed one gets its frame count back (restore)
+        self.collector = Collector(
+            self.env, self.agent.actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.steps,
+            init_random_frames=cfg.init_random_frames, device=self.device, storing_device=self.device,
+            auto_register_policy_transforms=False,
+        )
+        self.frames, self.updates = 0, 0
+        self.last_eval: dict[str, float] = {}
+        self.successes: list[float] = []
+        self.logged_upto: int | None = None
+        self._np = np
+
+    # -- checkpoints -------------------------------------------------------------------------------------
+
+    def save(self) -> None:
+        from momo_rl.checkpoint import capture_rng_state, checkpoint_path, list_checkpoints, prune_checkpoints
+        from momo_rl.checkpoint import save_checkpoint as write
+        from policies.sac import TRACKER_KIND
+
+        cfg, out, step = self.cfg, self.out, self.frames
+        if cfg.save_replay:  # first the buffer, then the checkpoint that names it (resume_point pairs them)
+            with atomic_directory(replay_dir(out, step), overwrite=True) as tmp:
+                self.buffer.dumps(tmp)
+        collector = self.collector.state_dict()
+        state = {"agent": self.agent, "actor": self.agent.actor, "optim": self.agent.optimizer_state(),
+                 "env": self.env.snapshot(),
+                 "collector": {"frames": collector["frames"], "iter": collector["iter"],
+                               "traj_pool": collector.get("traj_pool", {}),
+                               "carrier": self.collector._carrier.to_dict()}}
+        extra = {"dims": self.dims, "updates": self.updates, "eval": self.last_eval,
+                 "successes": list(self.successes)}
+        write(checkpoint_path(out, step), kind=TRACKER_KIND, step=step, config=to_dict(cfg), state=state,
+              rng=capture_rng_state(), extra=extra)
         prune_checkpoints(out, cfg.keep_checkpoints)
+        # one buffer on disk, the latest checkpoint's (the previous one stays until this checkpoint exists)
+        kept = {replay_dir(out, s) for s, _ in list_checkpoints(out)[-1:]}
+        for old in (out / "replay").glob("step_*") if (out / "replay").is_dir() else ():
+            if old not in kept:
+                shutil.rmtree(old, ignore_errors=True)
 
-    def evaluate() -> dict[str, float]:
-        return evaluate_goal_reaching(DeterministicPolicy(agent.actor), eval_cfg, cfg.eval_episodes,
-                                      seed=cfg.seed + 1_000_003, device=device)
+    def restore(self, ckpt: Any, path: Path) -> None:
+        """Put a checkpoint's training state back; the RNGs last (building the collector drew numbers)."""
+        from tensordict import TensorDict
 
-    if frames >= cfg.steps:
-        raise ValueError(f"{resume_from} is already at {frames} >= steps={cfg.steps} frames: raise steps")
+        from momo_rl.checkpoint import restore_rng_state
 
-    # -- training loop ------------------------------------------------------------------------------
-    collector = Collector(
-        env, agent.actor, frames_per_batch=cfg.frames_per_batch, total_frames=cfg.steps - frames,
-        init_random_frames=max(cfg.init_random_frames - frames, 0), device=device, storing_device=device,
-        auto_register_policy_transforms=False,
-    )
-    log = CsvLog(out / "metrics.csv", cfg.wandb, cfg)
-    start, last_eval, losses = time.perf_counter(), {}, {}
+        self.agent.load_state_dict(ckpt.state["agent"])
+        self.agent.load_optimizer_state(ckpt.state["optim"])
+        self.frames, self.updates = ckpt.step, int(ckpt.extra["updates"])
+        self.last_eval = dict(ckpt.extra.get("eval") or {})
+        self.successes = list(ckpt.extra.get("successes") or [])
+        self.logged_upto = ckpt.step
+        replay = replay_dir(self.out, ckpt.step)
+        legacy_replay = self.out / "replay"
+        if replay.is_dir():
+            self.buffer.loads(replay)
+        elif self.cfg.save_replay and legacy_replay.is_dir() and not any(legacy_replay.glob("step_*")):
+            self.buffer.loads(legacy_replay)  # the layout before replay/step_*: one buffer, maybe newer
+        exact = replay.is_dir() and "env" in ckpt.state and "collector" in ckpt.state
+        if "collector" in ckpt.state:
+            saved = ckpt.state["collector"]
+            self.collector.load_state_dict({"frames": saved["frames"], "iter": saved["iter"],
+                                            "traj_pool": saved["traj_pool"] or None}, strict=False)
+            pool = getattr(self.collector, "_traj_pool", None)
+            if pool is not None and saved["traj_pool"]:  # load_state_dict drew fresh ids: undo that
+                pool.load_state_dict(saved["traj_pool"])
+            carrier = TensorDict(saved["carrier"], batch_size=self.env.batch_size, device=self.device)
+            self.collector._carrier.update(carrier)
+        else:
+            self.collector.load_state_dict({"frames": ckpt.step, "iter": 0}, strict=False)
+        if "env" in ckpt.state:
+            self.env.restore(ckpt.state["env"])
+        else:
+            self.env.set_seed(self.cfg.seed + ckpt.step)
+        restore_rng_state(ckpt.rng)
+        note = "" if exact else " (inexact: this checkpoint lacks the env / collector / replay state)"
+        print(f"resumed {path} at {self.frames} frames ({len(self.buffer)} in replay){note}", file=sys.stderr)
 
-    def elapsed() -> float:
-        return round(time.perf_counter() - start, 1)
+    # -- the loop ------------------------------------------------------------------------------------------
 
-    successes: list[float] = []
-    bar = tqdm(total=cfg.steps, initial=frames, unit="frame", dynamic_ncols=True, disable=None)
-    for batch in collector:
-        buffer.extend(prepare_for_replay(batch).select(*REPLAY_KEYS))
-        successes.append(batch.get(("next", "is_success")).float().mean().item())
-        prev, frames = frames, frames + batch.numel()
-        if frames >= cfg.init_random_frames and len(buffer) >= cfg.sac.batch_size:
-            for _ in range(round(cfg.utd * batch.numel())):
-                losses = agent.update(buffer.sample())
-                updates += 1
-        bar.update(batch.numel())
+    def evaluate(self) -> dict[str, float]:
+        from policies.goal_env import evaluate_goal_reaching
+        from policies.sac import DeterministicPolicy
 
-        def crossed(every: int, prev: int = prev, now: int = frames) -> bool:
-            return every > 0 and now // every > prev // every
+        eval_cfg = dataclasses.replace(self.cfg.env, chain_goals=False)
+        return evaluate_goal_reaching(DeterministicPolicy(self.agent.actor), eval_cfg, self.cfg.eval_episodes,
+                                      seed=self.cfg.seed + 1_000_003, device=self.device)
 
-        row = None
-        if crossed(cfg.eval_every) or frames >= cfg.steps:
-            last_eval = evaluate()
-            row = {f"eval_{k}": v for k, v in last_eval.items()}
-            bar.set_postfix(success=f"{last_eval['success']:.3f}", alpha=f"{losses.get('alpha', 0):.3f}")
-        if row is not None or crossed(cfg.log_every):
-            row = {**(row or {}), **losses, "frames": frames, "updates": updates, "wall_s": elapsed(),
-                   "train_success": float(np.mean(successes))}
-            log(row)
-            successes.clear()
-        good_enough = cfg.target_success > 0 and last_eval.get("success", 0.0) >= cfg.target_success
-        done = frames >= cfg.steps or good_enough
-        if crossed(cfg.checkpoint_every) or done:
-            save(frames, last_eval)
-        if done:
-            break
-    collector.shutdown()
-    bar.close()
-    log.close()
+    def loop(self) -> dict[str, float]:
+        from tqdm import tqdm
 
-    # -- the deliverable: a small deterministic tracker checkpoint ---------------------------------------
-    final = {**last_eval, "frames": frames, "updates": updates, "wall_s": elapsed()}
-    save_checkpoint(out / "tracker.pt", kind=TRACKER_KIND, step=frames, config=to_dict(cfg),
-                    state={"actor": agent.actor}, extra={"dims": dims, "updates": updates, "eval": last_eval})
-    atomic_write_json(out / "summary.json", final)
-    print(json.dumps(final))
-    return final
+        cfg = self.cfg
+        log = CsvLog(self.out / "metrics.csv", cfg.wandb, cfg, upto=self.logged_upto)
+        start, losses = time.perf_counter(), {}
+        bar = tqdm(total=cfg.steps, initial=self.frames, unit="frame", dynamic_ncols=True, file=sys.stderr,
+                   disable=not cfg.progress, desc=f"tracker {cfg.env.map}")
+        for batch in self.collector:
+            losses = self.step(batch) or losses
+            bar.update(batch.numel())
+            prev = self.frames - batch.numel()
+
+            def crossed(every: int, prev: int = prev, now: int = self.frames) -> bool:
+                return every > 0 and now // every > prev // every
+
+            row = None
+            if crossed(cfg.eval_every) or self.frames >= cfg.steps:
+                self.last_eval = self.evaluate()
+                row = {f"eval_{k}": v for k, v in self.last_eval.items()}
+                bar.set_postfix(success=f"{self.last_eval['success']:.3f}",
+                                alpha=f"{losses.get('alpha', 0):.3f}")
+            if row is not None or crossed(cfg.log_every):
+                log({**(row or {}), **losses, "frames": self.frames, "updates": self.updates,
+                     "wall_s": round(time.perf_counter() - start, 1),
+                     "train_success": float(self._np.mean(self.successes))})
+                self.successes.clear()
+            good_enough = cfg.target_success > 0 and self.last_eval.get("success", 0.0) >= cfg.target_success
+            done = self.frames >= cfg.steps or good_enough
+            if crossed(cfg.checkpoint_every) or done:
+                self.save()
+            if done:
+                break
+        self.collector.shutdown()
+        bar.close()
+        log.close()
+        return self.finish(round(time.perf_counter() - start, 1))
+
+    def step(self, batch: Any) -> dict[str, float] | None:
+        """One collected batch into the replay buffer, then its ``utd × frames`` SAC updates."""
+        from policies.sac import prepare_for_replay
+
+        self.buffer.extend(prepare_for_replay(batch).select(*REPLAY_KEYS))
+        self.successes.append(batch.get(("next", "is_success")).float().mean().item())
+        self.frames += batch.numel()
+        losses = None
+        if self.frames >= self.cfg.init_random_frames and len(self.buffer) >= self.cfg.sac.batch_size:
+            for _ in range(round(self.cfg.utd * batch.numel())):
+                losses = self.agent.update(self.buffer.sample())
+                self.updates += 1
+        return losses
+
+    def finish(self, wall_s: float) -> dict[str, float]:
+        """The deliverable: a small deterministic tracker checkpoint, and the run's summary."""
+        from momo_rl.checkpoint import save_checkpoint
+        from policies.sac import TRACKER_KIND
+
+        final = {**self.last_eval, "frames": self.frames, "updates": self.updates, "wall_s": wall_s}
+        save_checkpoint(self.out / "tracker.pt", kind=TRACKER_KIND, step=self.frames,
+                        config=to_dict(self.cfg), state={"actor": self.agent.actor},
+                        extra={"dims": self.dims, "updates": self.updates, "eval": self.last_eval})
+        atomic_write_json(self.out / "summary.json", final)
+        print(json.dumps(final))
+        return final
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_cli(main))

@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import dataclasses
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Protocol
 
 import mujoco
@@ -36,6 +35,7 @@ from momo_rl.envs.costs import obstacle_distance, risk_cost, segment_clearance
 from momo_rl.envs.maps import GridMap, load_map
 from momo_rl.envs.point import AGENT_RADIUS, agent_contacts, point_model
 from policies.grid_planner import build_graph
+from policies.tracker_config import GoalEnvConfig
 
 __all__ = [
     "BatchSimulator",
@@ -46,37 +46,6 @@ __all__ = [
     "evaluate_goal_reaching",
     "make_goal_env",
 ]
-
-
-@dataclass
-class GoalEnvConfig:
-    """The goal-reaching task a tracker is trained on (and must match at evaluation)."""
-
-    kind: str = "point"  # which batch simulator: only "point" so far
-    map: str = "four_obstacles"  # configs/maps/<map>.yaml
-    goal_index: list[int] = field(default_factory=lambda: [0, 1])  # observation dims that form the goal
-    min_cells: int = 1  # goal path distance from the start, in grid moves (8-connected BFS)
-    max_cells: int = 5
-    success_radius: float = 0.15  # metres
-    max_steps: int = 100  # episode length (truncation)
-    chain_goals: bool = True  # on success draw the next goal from where the agent is (moving starts)
-    # training only: this share of the sampled goals is drawn among those a wall hides from the start
-    # cell's centre (the hard ones in a floor plan with doorways); 0 = uniform. Evaluation is uniform.
-    hidden_goal_fraction: float = 0.0
-
-    def validate(self) -> None:
-        if self.kind != "point":
-            raise ValueError(f"env.kind must be 'point' (the only simulator so far), got {self.kind!r}")
-        if not 1 <= self.min_cells <= self.max_cells:
-            raise ValueError(f"need 1 <= min_cells <= max_cells, got {self.min_cells}..{self.max_cells}")
-        if not self.success_radius > 0:
-            raise ValueError(f"env.success_radius must be > 0, got {self.success_radius}")
-        if self.max_steps < 1:
-            raise ValueError(f"env.max_steps must be >= 1, got {self.max_steps}")
-        if not 0.0 <= self.hidden_goal_fraction <= 1.0:
-            raise ValueError(f"env.hidden_goal_fraction must be in [0, 1], got {self.hidden_goal_fraction}")
-        if not self.goal_index or len(set(self.goal_index)) != len(self.goal_index):
-            raise ValueError(f"env.goal_index must be distinct observation dims, got {self.goal_index}")
 
 
 class BatchSimulator(Protocol):
@@ -125,6 +94,22 @@ class PointSimulator:
         xy = self.data.qpos.reshape(-1, 2)
         contact = agent_contacts(self.model, self.data, self.num_agents)
         return risk_cost(xy, self.grid_map), obstacle_distance(xy, self.grid_map), contact
+
+    def get_state(self) -> np.ndarray:
+        """MuJoCo's full integration state (time, qpos, qvel, act, ctrl, solver warm start ...): restoring
+        it with :meth:`set_state` makes the following steps bitwise those of the uninterrupted run."""
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.ascontiguousarray(state, dtype=np.float64)
+        if state.shape != (mujoco.mj_stateSize(self.model, spec),):
+            raise ValueError(f"simulator state has {state.size} values, this model needs "
+                             f"{mujoco.mj_stateSize(self.model, spec)} (another map or number of agents?)")
+        mujoco.mj_setState(self.model, self.data, state, spec)
 
 
 class GridGoalSampler:
@@ -338,6 +323,28 @@ class GoalReachingEnv(EnvBase):
 
     def _set_seed(self, seed: int | None) -> None:
         self.rng = np.random.default_rng(seed)
+
+    def snapshot(self) -> dict:
+        """Everything the next steps depend on: simulator state, goals, counters and the goal RNG (plain
+        tensors and ints, so a checkpoint can hold it); :meth:`restore` puts it back."""
+        get_state = getattr(self.simulator, "get_state", None)
+        if get_state is None:
+            raise TypeError(f"{type(self.simulator).__name__} cannot save its state (no get_state())")
+        return {"simulator": torch.from_numpy(get_state()), "goal": self._goal.cpu().clone(),
+                "start": self._start.cpu().clone(), "reached": self._reached.cpu().clone(),
+                "steps": self._steps.cpu().clone(), "rng": self.rng.bit_generator.state}
+
+    def restore(self, snapshot: dict) -> None:
+        self.simulator.set_state(snapshot["simulator"].cpu().numpy())
+        for name in ("goal", "start", "reached", "steps"):
+            saved = snapshot[name]
+            current = getattr(self, f"_{name}")
+            if saved.shape != current.shape:
+                raise ValueError(f"env snapshot {name}: {list(saved.shape)}, env: {list(current.shape)}")
+            current.copy_(saved.to(current.device))
+        rng = np.random.default_rng()
+        rng.bit_generator.state = snapshot["rng"]
+        self.rng = rng
 
 
 def make_goal_env(

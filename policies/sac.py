@@ -16,7 +16,6 @@ policy from it alone and refuses a checkpoint trained on another env.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import torch
@@ -31,6 +30,7 @@ from torchrl.objectives import SACLoss, SoftUpdate
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
 from momo_rl.config import from_dict
 from policies.goal_env import GoalEnvConfig
+from policies.tracker_config import SACConfig, TrackerConfig
 
 __all__ = [
     "TRACKER_KIND",
@@ -48,59 +48,6 @@ __all__ = [
 
 TRACKER_KIND = "sac_tracker"
 SEGMENT_END = ("next", "segment_end")  # episode end, or the end of a collected batch row
-
-
-@dataclass
-class SACConfig:
-    hidden: int = 128
-    depth: int = 2
-    gamma: float = 0.98
-    tau: float = 0.005  # target network soft-update rate
-    lr: float = 1e-3
-    batch_size: int = 256
-    alpha_init: float = 0.1
-    buffer_size: int = 300_000
-    her_ratio: float = 0.8  # fraction of sampled goals relabelled with a future achieved position
-
-
-@dataclass
-class TrackerConfig:
-    """Everything ``train_tracker.py`` needs; stored whole in every tracker checkpoint."""
-
-    env: GoalEnvConfig = field(default_factory=GoalEnvConfig)
-    sac: SACConfig = field(default_factory=SACConfig)
-    steps: int = 50_000  # environment frames in total (all agents)
-    num_envs: int = 16  # agents stepped together
-    frames_per_batch: int = 400  # frames per collector batch (num_envs × rollout length)
-    utd: float = 1.0  # gradient updates per collected frame
-    init_random_frames: int = 4_000  # uniform random actions first
-    eval_every: int = 10_000  # frames between evaluations on fixed goals
-    eval_episodes: int = 256
-    checkpoint_every: int = 10_000
-    keep_checkpoints: int = 2
-    log_every: int = 2_000
-    device: str = "cpu"
-    seed: int = 0
-    threads: int = 1  # torch CPU threads (2-core machines: 1)
-    out: str = "runs/tracker/point_four_obstacles"
-    resume: bool = False  # continue from the latest checkpoint in ``out``
-    overwrite: bool = False  # replace an existing ``out`` when not resuming
-    wandb: bool = False  # also log to wandb, offline
-    save_replay: bool = True  # dump the replay buffer beside the checkpoints (exact resume; ~1.3 kB/frame)
-    target_success: float = 0.0  # stop early once an evaluation reaches this success rate (0: never)
-
-    def validate(self) -> None:
-        self.env.validate()
-        if self.frames_per_batch % self.num_envs:
-            raise ValueError(
-                f"frames_per_batch ({self.frames_per_batch}) must be a multiple of num_envs ({self.num_envs})"
-            )
-        if self.steps < self.frames_per_batch:
-            raise ValueError(f"steps ({self.steps}) must be >= frames_per_batch ({self.frames_per_batch})")
-        if not 0.0 <= self.sac.her_ratio <= 1.0:
-            raise ValueError(f"sac.her_ratio must lie in [0, 1], got {self.sac.her_ratio}")
-        if self.utd <= 0:
-            raise ValueError(f"utd must be > 0, got {self.utd}")
 
 
 class GoalConditionedMLP(nn.Module):
