@@ -16,6 +16,7 @@ model was trained on (the demo does this for the shipped checkpoint).
 
 from __future__ import annotations
 
+import functools
 import json
 import platform
 import sys
@@ -28,11 +29,12 @@ import yaml
 from tqdm import tqdm
 
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
+from momo_rl.cli_errors import run_cli
 from momo_rl.config import parse_config, split_argv, to_dict
-from momo_rl.data.dataset import load_dataset, write_dataset
+from momo_rl.data.dataset import DATASET_FILES, DATASET_PROGRAM, load_dataset, write_dataset
 from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
-from momo_rl.io import ExistsError
+from momo_rl.io import ExistsError, check_output_path, check_overwrite, hold_lock, remove_stale_partials
 from policies.collect import CollectConfig
 
 
@@ -85,6 +87,24 @@ def env_id_of(map_name: str) -> str | None:
     return next((env_id for env_id, m in ENV_IDS.items() if m == map_name), None)
 
 
+def _one_writer(make):
+    """Run ``make(cfg, ...)`` as the only writer of ``cfg.out`` (a second one is refused at once), after
+    refusing an output it may not replace and removing the temporaries its own killed runs left."""
+
+    @functools.wraps(make)
+    def locked(cfg: GenerateConfig, *args, **kwargs) -> Path:
+        cfg.validate()
+        out = Path(cfg.out)
+        check_output_path(out)
+        with hold_lock(out):
+            check_overwrite(out, cfg.overwrite, DATASET_PROGRAM, owns=DATASET_FILES, legacy=("meta.json",))
+            remove_stale_partials(out)
+            return make(cfg, *args, **kwargs)
+
+    return locked
+
+
+@_one_writer
 def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     """Collect, label and write the dataset described by ``cfg``; returns its path."""
     cfg.validate()
@@ -176,13 +196,11 @@ def env_of_argv(argv: list[str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    try:
-        generate(parse_config(config_schema(spec_for_map(env_of_argv(argv))), argv))
-    except (ValueError, FileNotFoundError, FileExistsError) as e:  # bad input: say why, write nothing
-        print(f"error: {e}", file=sys.stderr)
-        return 2
-    return 0
+    def run(args: list[str]) -> None:
+        generate(parse_config(config_schema(spec_for_map(env_of_argv(args))), args))
+
+    # bad input (every ValueError here is validation): one line, exit 2, nothing written
+    return run_cli(run, argv, user_errors=(ValueError, FileNotFoundError, FileExistsError))
 
 
 if __name__ == "__main__":

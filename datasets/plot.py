@@ -25,6 +25,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from momo_rl.cli_errors import run_cli  # noqa: E402
 from momo_rl.config import ConfigError, config_help, load_config  # noqa: E402
 from momo_rl.data.dataset import OfflineDataset, load_dataset  # noqa: E402
 from momo_rl.envs.costs import obstacle_distance, risk_cost  # noqa: E402
@@ -40,6 +41,13 @@ class PlotConfig:
     stats_per_level: int = 3000  # trajectories per level used for the clearance statistics (sampled)
     seed: int = 0
     dpi: int = 110
+
+    def validate(self) -> None:
+        if self.split not in ("train", "held"):
+            raise ValueError(f"split must be train | held, got {self.split!r}")
+        for name in ("n_per_level", "stats_per_level", "dpi"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
 
 
 def dataset_map(ds: OfflineDataset) -> GridMap:
@@ -190,12 +198,8 @@ def plot_dataset(
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    try:
-        return _main(argv)
-    except (ValueError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    """The command line; a user error is one line on stderr and exit code 2 (``--debug``: traceback)."""
+    return run_cli(_main, argv, user_errors=(ValueError, FileNotFoundError))
 
 
 def _main(argv: list[str]) -> int:
@@ -207,11 +211,13 @@ def _main(argv: list[str]) -> int:
     if len(paths) != 1:
         raise ConfigError("usage: datasets/plot.py DATASET_DIR [out=FILE.png] [split=train] [n_per_level=25]")
     cfg = load_config(PlotConfig, overrides=[a for a in argv if "=" in a])
+    out = Path(cfg.out) if cfg.out else Path(paths[0]) / "overview.png"
+    if out.is_dir():
+        raise ConfigError(f"out={out} is a directory (give a file name, e.g. out={out / 'overview.png'})")
     torch.set_num_threads(1)
     ds = load_dataset(paths[0], split=cfg.split)
     grid_map = dataset_map(ds)
     png, summary = plot_dataset(ds, grid_map, cfg)
-    out = Path(cfg.out) if cfg.out else Path(paths[0]) / "overview.png"
     atomic_write_bytes(out, png)
     print(json.dumps({"figure": str(out), "levels": summary}, indent=1))
     return 0

@@ -34,6 +34,7 @@ from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
+_IMPORTED_AT = time.time()
 OUTPUT_MARKER = ".momo_rl_output"  # JSON: the program that made the directory and the files it wrote
 # left by a killed atomic write of ours (at any depth)
 _OUR_TEMPORARIES = (".*.tmp", "*/.*.tmp", ".*.partial/*", "*/.*.partial/*", ".*.old-*", "*/.*.old-*")
@@ -196,15 +197,25 @@ def check_overwrite(path: str | Path, overwrite: bool, program: str, owns: Seque
                               f"(move that file away or choose another output path)")
 
 
+def process_start_time() -> float:
+    """When this process started (epoch seconds; Linux /proc, else the time this module was imported)."""
+    with contextlib.suppress(OSError, ValueError, IndexError):
+        ticks = int(Path("/proc/self/stat").read_text().rsplit(")", 1)[1].split()[19])
+        boot = next(int(line.split()[1]) for line in Path("/proc/stat").read_text().splitlines()
+                    if line.startswith("btime"))
+        return boot + ticks / os.sysconf("SC_CLK_TCK")
+    return _IMPORTED_AT
+
+
 def remove_stale_partials(path: str | Path, started_before: float | None = None) -> list[Path]:
     """Delete the temporaries a killed :func:`atomic_directory` of ``path`` left beside it.
 
     Only names of that function's pattern (``.<name>.*.partial``, ``.<name>.old-<pid>``) older than
-    ``started_before`` (default: now) are removed; call it while holding :func:`hold_lock` on ``path``,
-    so no live writer of the same output can own them. Returns what was removed.
+    ``started_before`` (default: this process's start) are removed; call it while holding
+    :func:`hold_lock` on ``path``, so no live writer of the same output can own them. Returns them.
     """
     path = Path(path)
-    started_before = time.time() if started_before is None else started_before
+    started_before = process_start_time() if started_before is None else started_before
     removed = []
     if not path.parent.is_dir():
         return removed

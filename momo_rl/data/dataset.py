@@ -28,13 +28,18 @@ from torch import Tensor
 
 from momo_rl.data.cvar import segment_cvar
 from momo_rl.data.scaler import DeltaScaler
-from momo_rl.io import atomic_directory, atomic_write_json
+from momo_rl.io import atomic_directory, atomic_write_json, mark_output
 
-__all__ = ["FORMAT_VERSION", "SPLITS", "DatasetError", "OfflineDataset", "write_dataset", "load_dataset"]
+__all__ = ["DATASET_FILES", "DATASET_PROGRAM", "FORMAT_VERSION", "SPLITS", "DatasetError", "OfflineDataset",
+           "write_dataset", "load_dataset"]
 
 FORMAT_VERSION = 1
 SPLITS = ("train", "held")
 META_FILE = "meta.json"
+# The ownership marker of a dataset directory (momo_rl.io.mark_output) and the names a dataset holds
+# (overview.png: datasets/plot.py's default figure), so overwrite=true replaces nothing else.
+DATASET_PROGRAM = "momo_rl.dataset"
+DATASET_FILES = (META_FILE, "train/*", "held/*", "overview.png")
 OBS, ACTION, NEXT_OBS, COST, DONE, EPISODE = (
     "observation", "action", ("next", "observation"), ("next", "cost"), ("next", "done"), "episode"
 )
@@ -268,6 +273,7 @@ def write_dataset(
             meta["content_hash"][split] = _split_hash(files)
             meta["counts"][split] = {"trajectories": int(ids.numel()), "transitions": int(step_index.numel())}
         atomic_write_json(tmp / META_FILE, meta)
+        mark_output(tmp, DATASET_PROGRAM)
     return path
 
 
