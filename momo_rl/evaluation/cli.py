@@ -52,7 +52,7 @@ class EvaluationError(ValueError):
 def parse_deltas(spec: str) -> list[float]:
     """``"0.3"`` → [0.3]; ``"0,0.5,1"`` → [0, 0.5, 1]; ``"0..1"`` → 11 values; ``"0..1:21"`` → 21 values.
 
-    Values are sorted and de-duplicated; every value must be a number in [0, 1].
+    Values are sorted; every value must be a number in [0, 1], and a repeated value is an error.
     """
     spec = spec.strip()
 
@@ -89,6 +89,8 @@ def parse_deltas(spec: str) -> list[float]:
                 f"--delta {spec!r}: expected a value, a list like 0,0.5,1 or a range like 0..1"
             )
         values = [number(p) for p in parts]
+        if len({round(v, 10) for v in values}) < len(values):  # ρ would be NaN on a merged grid
+            raise EvaluationError(f"--delta {spec!r}: a Δ value is repeated (give each value once)")
     return sorted({round(v, 10) for v in values})
 
 
