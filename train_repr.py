@@ -142,8 +142,8 @@ def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
         if cfg.resume:
             return latest_checkpoint(run_dir)
         if not cfg.overwrite:
-            raise ExistsError(f"{run_dir} already holds a run: pass resume=true to continue it or "
-                              f"overwrite=true to replace it")
+            raise ExistsError(f"{run_dir} already holds a run (pass resume=true to continue it or "
+                              f"overwrite=true to replace it)")
         check_overwrite(run_dir, True, "train_repr", owns=RUN_FILES, legacy=("config.json", "checkpoints"))
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)

@@ -97,7 +97,8 @@ def atomic_directory(path: str | Path, overwrite: bool = False, program: str | N
     elif path.exists() and not overwrite:
         raise ExistsError(f"{path} already exists; pass overwrite=True (--overwrite) to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".partial", dir=path.parent))
+    # the writer's PID in the name: remove_stale_partials tells a killed writer's leftovers from a live one's
+    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.{os.getpid()}-", suffix=".partial", dir=path.parent))
     try:
         yield tmp
         if program is not None:
@@ -207,22 +208,42 @@ def process_start_time() -> float:
     return _IMPORTED_AT
 
 
-def remove_stale_partials(path: str | Path, started_before: float | None = None) -> list[Path]:
-    """Delete the temporaries a killed :func:`atomic_directory` of ``path`` left beside it.
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # alive, another user's
+        return True
+    return True
 
-    Only names of that function's pattern (``.<name>.*.partial``, ``.<name>.old-<pid>``) older than
-    ``started_before`` (default: this process's start) are removed; call it while holding
-    :func:`hold_lock` on ``path``, so no live writer of the same output can own them. Returns them.
+
+def _is_stale(temporary: Path, prefix: str, started_before: float) -> bool:
+    """A temporary whose writer is gone: its PID (in the name) is dead, or, unnamed, it predates us."""
+    tag = temporary.name[len(prefix):].split("-", 1)[0].removesuffix(".partial")
+    if tag.isdigit():
+        return int(tag) != os.getpid() and not _pid_alive(int(tag))
+    return temporary.lstat().st_mtime < started_before
+
+
+def remove_stale_partials(path: str | Path, started_before: float | None = None) -> list[Path]:
+    """Delete the temporaries killed :func:`atomic_directory` calls of ``path`` left beside it.
+
+    Only names of that function's pattern are touched (``.<name>.<pid>-*.partial``, ``.<name>.old-<pid>``),
+    and only when their writer's PID is no longer alive (a name without a PID: when older than
+    ``started_before``, default this process's start). Call it while holding :func:`hold_lock` on
+    ``path``. Returns what was removed.
     """
     path = Path(path)
     started_before = process_start_time() if started_before is None else started_before
-    removed = []
+    removed: list[Path] = []
     if not path.parent.is_dir():
         return removed
-    for pattern in (f".{path.name}.*.partial", f".{path.name}.old-*"):
+    for prefix in (f".{path.name}.", f".{path.name}.old-"):
+        pattern = f"{prefix}*.partial" if not prefix.endswith("old-") else f"{prefix}*"
         for stale in path.parent.glob(pattern):
             with contextlib.suppress(FileNotFoundError):
-                if stale.lstat().st_mtime >= started_before:
+                if not _is_stale(stale, prefix, started_before):
                     continue
                 if stale.is_dir() and not stale.is_symlink():
                     shutil.rmtree(stale)
