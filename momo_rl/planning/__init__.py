@@ -1,7 +1,13 @@
 """Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`,
 and plan repair for execution (`refine_plans`)."""
 
-from momo_rl.planning.decoding import SupportEmbeddings, SupportIndex, nearest_neighbours
+from momo_rl.planning.decoding import (
+    DeltaGridIndex,
+    GridIndexConfig,
+    SupportEmbeddings,
+    SupportIndex,
+    nearest_neighbours,
+)
 from momo_rl.planning.gauss_markov import (
     GaussMarkovFactor,
     apply_operator,
@@ -18,8 +24,10 @@ from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_delta, ch
 from momo_rl.planning.refine import Demonstrations, PlanRepair, RefineConfig, RefinedPlans, refine_plans
 
 __all__ = [
+    "DeltaGridIndex",
     "Demonstrations",
     "GaussMarkovFactor",
+    "GridIndexConfig",
     "LatentPlanner",
     "MoMoPlanner",
     "PlanRepair",

@@ -28,7 +28,16 @@ from tensordict.nn import TensorDictModule
 from torch import Tensor, nn
 
 from momo_rl.planning.cache import LRUCache
-from momo_rl.planning.decoding import DEFAULT_CHUNK_ELEMENTS, Backend, SupportEmbeddings, SupportIndex
+from momo_rl.planning.decoding import (
+    DECODE_MODES,
+    DEFAULT_CHUNK_ELEMENTS,
+    Backend,
+    Decode,
+    DeltaGridIndex,
+    GridIndexConfig,
+    SupportEmbeddings,
+    SupportIndex,
+)
 from momo_rl.planning.gauss_markov import apply_operator, gauss_markov_operator
 
 SA_KINDS = frozenset({"ivi_sa", "pca_sa", "vip_sa"})
@@ -84,6 +93,13 @@ class LatentPlanner(nn.Module):
     off the map or inside obstacles are rejected. ``backend``: the exact nearest-neighbour search
     (:class:`~momo_rl.planning.decoding.SupportIndex`).
 
+    ``decode``: ``"exact"`` (default) embeds the whole support under each new queried Δ and searches it
+    exactly; ``"indexed"`` (MoMo) decodes through a :class:`~momo_rl.planning.decoding.DeltaGridIndex`:
+    the support embedded once at a grid of Δ (``index_config``), candidates fetched at the nearest grid
+    value, ψ_Δ at the exact Δ on the candidates only. A cold query then costs a few hundred rows of ψ_Δ,
+    not M; ``build_index()`` builds the grid up front. Kinds whose support embedding does not depend on
+    the queried Δ decode exactly either way (one embedding, computed once).
+
     One planner may be shared by several threads: its per-Δ caches (frozen encoders, support indices,
     plan operators) are :class:`~momo_rl.planning.cache.LRUCache` s, and frozen encoders keep their
     work buffers per thread.
@@ -102,8 +118,14 @@ class LatentPlanner(nn.Module):
         backend: Backend = "auto",
         solve_dtype: torch.dtype = torch.float64,
         device: torch.device | str | None = None,
+        decode: Decode = "exact",
+        index_config: GridIndexConfig | None = None,
     ) -> None:
         super().__init__()
+        if decode not in DECODE_MODES:
+            raise ValueError(f"decode must be one of {DECODE_MODES}, got {decode!r}")
+        if index_config is not None and not isinstance(index_config, GridIndexConfig):
+            raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
         missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
         if missing:
             raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
@@ -143,8 +165,11 @@ class LatentPlanner(nn.Module):
         self.backend: Backend = backend
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
+        self.decode: Decode = decode
+        self.index_config = index_config or GridIndexConfig()
         self._encoders: LRUCache[float, Callable[[Tensor], Tensor]] = LRUCache(cache_size)
         self._support = self._make_support()
+        self.grid_index = self._make_grid_index()
         self._operators: LRUCache[tuple[float | None, int], tuple[Tensor, Tensor]] = LRUCache(cache_size)
 
     # -- which embedding each kind uses ------------------------------------------------------------
@@ -168,12 +193,22 @@ class LatentPlanner(nn.Module):
             chunk_elements=self.chunk_elements,
         )
 
+    def _make_grid_index(self) -> DeltaGridIndex:
+        # grid values' encoders are made, not cached: they would push queried Δ out of the LRU
+        return DeltaGridIndex(lambda g: self._make_encoder(float(np.float32(g))), self.support_obs,
+                              self.index_config)
+
+    def build_index(self) -> DeltaGridIndex:
+        """Choose the Δ grid of ``decode="indexed"`` and build every grid value's index now."""
+        return self.grid_index.build()
+
     def clear_cache(self) -> None:
         """Forget everything computed per Δ (support embeddings, frozen encoders, plan operators).
 
         They are computed from the representation's weights when a Δ is first queried; after changing
         those weights (training on, ``load_state_dict``) call this, or plans mix old and new weights."""
         self._support = self._make_support()
+        self.grid_index = self._make_grid_index()
         self._operators.clear()
         self._encoders.clear()
 
@@ -205,6 +240,14 @@ class LatentPlanner(nn.Module):
     def support_index(self, delta: float | None) -> SupportIndex:
         """The nearest-neighbour index over ψ(support) used to decode a query at ``delta`` (cached)."""
         return self._support.get(delta if self.decodes_under_query_delta else None)
+
+    def nearest_support_rows(self, delta: float, latents: Tensor) -> Tensor:
+        """Indices [..., knn] of the held-out rows that latents [..., d_z] at ``delta`` decode to."""
+        if self.decode == "indexed" and self.decodes_under_query_delta:
+            idx, _ = self.grid_index.query(latents, delta, self.encoder_at(delta), self.knn)
+        else:
+            idx, _ = self.support_index(delta).query(latents, self.knn)
+        return idx
 
     def is_cached(self, delta: float | None) -> bool:
         return self._support.cached(delta if self.decodes_under_query_delta else None)
@@ -291,7 +334,7 @@ class LatentPlanner(nn.Module):
                 z0, zg = ends.split(q0.shape[0])
                 P, Q = self.plan_operator(value, n)
                 z = apply_operator(P, Q, z0, zg)
-                idx, _ = self.support_index(value).query(z, self.knn)
+                idx = self.nearest_support_rows(value, z)
                 decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
                 if rows is None:
                     waypoints, latents = decoded, z
