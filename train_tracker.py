@@ -98,9 +98,11 @@ def replay_dir(out: Path, step: int) -> Path:
 def resume_point(out: Path, cfg: TrackerConfig) -> Path | None:
     """The checkpoint to resume from: the latest whose replay buffer is on disk (a kill between writing
     the buffer and the checkpoint leaves them out of step), else the latest; None: start fresh."""
-    from momo_rl.checkpoint import list_checkpoints
+    if not (cfg.resume and out.is_dir()):
+        return None
+    from momo_rl.checkpoint import list_checkpoints  # imports torch: only when there is something to resume
 
-    found = list_checkpoints(out) if cfg.resume and out.is_dir() else []
+    found = list_checkpoints(out)
     for step, path in reversed(found):
         if not cfg.save_replay or replay_dir(out, step).is_dir():
             return path
