@@ -119,3 +119,57 @@ def test_bad_inputs_are_named():
         viterbi_path(z0, zg, candidates, A, -1.0)
     with pytest.raises(ValueError, match="positive int"):
         viterbi_decode(SupportIndex(torch.randn(10, 3)), mean, z0, zg, A, C, k=0)
+
+
+def _planner_setup(kind: str):
+    from momo_rl.models import ModelConfig, make_representation
+
+    torch.manual_seed(0)
+    rep = make_representation(ModelConfig(kind=kind, width=16, n_blocks=2, film_width=16, film_layers=2,
+                                          lowrank_width=16)).eval()
+    if kind == "momo":
+        torch.nn.init.normal_(rep.film.net[-1].weight, std=0.5)
+    g = torch.Generator().manual_seed(5)
+    support = torch.randn(600, 4, generator=g)
+    start, goal = torch.randn(7, 4, generator=g), torch.randn(7, 4, generator=g)
+    pref = torch.rand(7, generator=g)
+    return rep, support, torch.rand(600, generator=g), start, goal, pref
+
+
+@pytest.mark.parametrize("kind", ["momo", "ivi", "ivi_sa"])
+def test_planner_decode_viterbi_picks_likelier_chains_among_the_nearest(kind):
+    from momo_rl.planning import MoMoPlanner
+
+    rep, support, support_delta, start, goal, pref = _planner_setup(kind)
+    exact = MoMoPlanner(rep, support, support_delta, n_waypoints=6)
+    one = MoMoPlanner(rep, support, support_delta, n_waypoints=6, decode="viterbi")
+    assert torch.equal(one.plan(start, goal, pref)[0], exact.plan(start, goal, pref)[0])  # knn = 1: NN
+    viterbi = MoMoPlanner(rep, support, support_delta, n_waypoints=6, decode="viterbi", knn=8)
+    waypoints, latents = viterbi.plan(start, goal, pref)
+    torch.testing.assert_close(latents, exact.plan(start, goal, pref)[1])  # same latent plan
+    assert waypoints.shape == (7, 6, 4)
+    gained = 0.0
+    with torch.no_grad():  # IvI's encode would otherwise track gradients
+        for q in range(7):
+            delta = float(pref[q]) if rep.conditioned else None
+            index = exact.planner.support_index(delta)
+            enc = exact.planner.encoder_at(float(pref[q])) if kind == "momo" else None
+            z0, zg = (enc(torch.stack([start[q], goal[q]])) if enc is not None
+                      else rep.encode(torch.stack([start[q], goal[q]]), pref[q] if rep.conditioned else None))
+            knn, _ = index.query(latents[q], 8)
+            rows = (support.unsqueeze(0) == waypoints[q].unsqueeze(1)).all(-1).float().argmax(-1)  # [n]
+            assert (knn == rows.unsqueeze(-1)).any(-1).all()  # each decoded state is one of its 8 nearest
+            A = rep.transition(torch.tensor(float(pref[q])) if rep.conditioned else None).reshape(4, 4)
+            chain = sequence_log_likelihood(z0, zg, index.embeddings[rows], A, rep.norm_target)
+            nearest = sequence_log_likelihood(z0, zg, index.embeddings[knn[:, 0]], A, rep.norm_target)
+            assert chain >= nearest - 1e-4
+            gained += float(chain - nearest)
+    assert gained > 0
+
+
+def test_planner_rejects_an_unknown_decode():
+    from momo_rl.planning import MoMoPlanner
+
+    rep, support, support_delta, *_ = _planner_setup("ivi")
+    with pytest.raises(ValueError, match="viterbi"):
+        MoMoPlanner(rep, support, support_delta, decode="beam")

@@ -39,6 +39,7 @@ from momo_rl.planning.decoding import (
     SupportIndex,
 )
 from momo_rl.planning.gauss_markov import apply_operator, gauss_markov_operator
+from momo_rl.planning.viterbi import planner_viterbi_rows
 
 SA_KINDS = frozenset({"ivi_sa", "pca_sa", "vip_sa"})
 PLANS_BY = ("gauss_markov", "interpolation")
@@ -98,7 +99,10 @@ class LatentPlanner(nn.Module):
     the support embedded once at a grid of Δ (``index_config``), candidates fetched at the nearest grid
     value, ψ_Δ at the exact Δ on the candidates only. A cold query then costs a few hundred rows of ψ_Δ,
     not M; ``build_index()`` builds the grid up front. Kinds whose support embedding does not depend on
-    the queried Δ decode exactly either way (one embedding, computed once).
+    the queried Δ decode exactly either way (one embedding, computed once). ``"viterbi"``: of each
+    waypoint's ``knn`` nearest held-out states (exact search), the sequence most likely under the
+    Gauss-Markov chain of A_Δ with start and goal fixed (:mod:`momo_rl.planning.viterbi`); knn = 1 is
+    nearest neighbour.
 
     One planner may be shared by several threads: its per-Δ caches (frozen encoders, support indices,
     plan operators) are :class:`~momo_rl.planning.cache.LRUCache` s, and frozen encoders keep their
@@ -122,8 +126,8 @@ class LatentPlanner(nn.Module):
         index_config: GridIndexConfig | None = None,
     ) -> None:
         super().__init__()
-        if decode not in DECODE_MODES:
-            raise ValueError(f"decode must be one of {DECODE_MODES}, got {decode!r}")
+        if decode not in (*DECODE_MODES, "viterbi"):
+            raise ValueError(f"decode must be one of {(*DECODE_MODES, 'viterbi')}, got {decode!r}")
         if index_config is not None and not isinstance(index_config, GridIndexConfig):
             raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
         missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
@@ -335,6 +339,9 @@ class LatentPlanner(nn.Module):
                 P, Q = self.plan_operator(value, n)
                 z = apply_operator(P, Q, z0, zg)
                 idx = self.nearest_support_rows(value, z)
+                if self.decode == "viterbi":  # one of the knn nearest per waypoint: [..., n, 1]
+                    idx = planner_viterbi_rows(self.representation, self.support_index(value), idx, z, z0, zg,
+                                               value)
                 decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
                 if rows is None:
                     waypoints, latents = decoded, z

@@ -90,6 +90,16 @@ def viterbi_path(z0: Tensor, zg: Tensor, candidates: Tensor, A: Tensor, c: float
     return torch.stack(choice[::-1], dim=-1)
 
 
+def viterbi_rows(embeddings: Tensor, candidates: Tensor, latents: Tensor, z0: Tensor, zg: Tensor, A: Tensor,
+                 c: float, waypoint_weight: float = 0.0) -> Tensor:
+    """Support rows [..., n] of the most likely chain, one of each waypoint's candidate rows [..., n, k].
+
+    embeddings [M, d]: ψ_Δ of the support; latents [..., n, d] the plan's latent waypoints, z0, zg [..., d]
+    its ends, A [d, d] (A_Δ)."""
+    choice = viterbi_path(z0, zg, embeddings[candidates].to(latents.dtype), A, c, latents, waypoint_weight)
+    return candidates.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
+
+
 def viterbi_decode(index, latents: Tensor, z0: Tensor, zg: Tensor, A: Tensor, c: float, k: int = 16,
                    waypoint_weight: float = 0.0) -> Tensor:
     """Support indices [..., n] decoded by :func:`viterbi_path` from a planner's nearest-neighbour index.
@@ -100,7 +110,20 @@ def viterbi_decode(index, latents: Tensor, z0: Tensor, zg: Tensor, A: Tensor, c:
     """
     if isinstance(k, bool) or not isinstance(k, int) or k < 1:
         raise ValueError(f"viterbi candidates k must be a positive int, got {k!r}")
-    cand_idx, _ = index.query(latents, min(k, len(index)))  # [..., n, k], nearest first
-    cand = index.embeddings[cand_idx].to(latents.dtype)  # [..., n, k, d]
-    choice = viterbi_path(z0, zg, cand, A, c, latents, waypoint_weight)
-    return cand_idx.gather(-1, choice.unsqueeze(-1)).squeeze(-1)
+    candidates, _ = index.query(latents, min(k, len(index)))  # [..., n, k], nearest first
+    return viterbi_rows(index.embeddings, candidates, latents, z0, zg, A, c, waypoint_weight)
+
+
+def planner_viterbi_rows(representation, index, candidates: Tensor, latents: Tensor, z0: Tensor, zg: Tensor,
+                         delta: float) -> Tensor:
+    """``LatentPlanner(decode="viterbi")``: of each waypoint's ``knn`` nearest support rows [..., n, knn]
+    (from ``index``, the planner's support index at this Δ), the ones on the most likely chain under the
+    representation's A_Δ (its transition; the identity for kinds that plan by interpolation). Returns
+    [..., n, 1], the layout of a 1-nearest-neighbour query."""
+    d = int(representation.latent_dim)
+    dtype, device = latents.dtype, latents.device
+    delta_t = torch.tensor(delta, dtype=dtype, device=device) if representation.conditioned else None
+    with torch.no_grad():
+        A = representation.transition(delta_t).detach().to(dtype).reshape(d, d)
+    rows = viterbi_rows(index.embeddings, candidates, latents, z0, zg, A, float(representation.norm_target))
+    return rows.unsqueeze(-1)
