@@ -83,17 +83,19 @@ def atomic_write_json(path: str | Path, obj: Any) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_directory(path: str | Path, overwrite: bool = False, program: str | None = None) -> Iterator[Path]:
+def atomic_directory(path: str | Path, overwrite: bool = False, program: str | None = None,
+                     legacy: Sequence[str] = ()) -> Iterator[Path]:
     """Yield a temporary directory that replaces ``path`` only when the block finishes without error.
 
     An existing ``path`` is refused unless ``overwrite``; even then it is removed only after the new
     content is complete, so an interrupted run keeps the old artefact intact. With ``program``, an
-    existing ``path`` must be that program's output (:func:`check_overwrite`), and the new directory
-    gets its ownership marker listing every file written into it.
+    existing ``path`` must be that program's output (:func:`check_overwrite`; ``legacy``: names that
+    mark its outputs from before markers), and the new directory gets its ownership marker listing
+    every file written into it.
     """
     path = Path(path)
     if program is not None:
-        check_overwrite(path, overwrite, program)
+        check_overwrite(path, overwrite, program, legacy=legacy)
     elif path.exists() and not overwrite:
         raise ExistsError(f"{path} already exists; pass overwrite=True (--overwrite) to replace it")
     path.parent.mkdir(parents=True, exist_ok=True)
