@@ -198,3 +198,17 @@ def test_the_batch_simulator_reports_safety() -> None:
     assert not contact.any() and sim.observation().shape == (2, 18)
     with pytest.raises(ValueError, match="column"):
         sim.reset(np.arange(1), np.array([[0.2, 0.0, 1.0]]))
+
+
+def test_the_world_draws_as_a_top_view() -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots()
+    try:
+        envs.get("drone").draw(ax)
+        assert len(ax.patches) == 3 and ax.get_xlim()[1] > DRONE.world_radius
+    finally:
+        plt.close(fig)

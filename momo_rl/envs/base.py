@@ -177,13 +177,31 @@ def spec_for_map(name_or_path: str | Path) -> EnvSpec:
 # ----------------------------------------------------------------------------------------- Point
 
 
+def point_metadata(grid_map: Any, source: str | Path | None, config: Any) -> dict[str, Any]:
+    """What a Point dataset's meta.json records about its map and risk levels."""
+    from momo_rl.envs.maps import map_path
+
+    try:
+        map_file: str | None = str(map_path(source if source is not None else grid_map.name))
+    except FileNotFoundError:
+        map_file = None
+    return {
+        "map": grid_map.name,
+        "map_file": map_file,
+        "map_spec": {"cell_size": grid_map.cell_size, "theta": grid_map.theta, "cost": grid_map.cost,
+                     "shape": list(grid_map.shape)},
+        "theta": grid_map.theta,
+        "risk_weights": [float(w) for w in config.risk_weights],
+        "risk_level_meaning": "index into risk_weights (w_Δ of the grid Q-iteration reward)",
+    }
+
+
 def point_spec(grid_map: Any, gym_id: str | None = None, source: str | Path | None = None) -> EnvSpec:
     """The 2-D Point agent in ``grid_map``: observation [x, y, vx, vy], action a force in [−1, 1]².
 
     ``source`` is the map's name or YAML path (recorded in datasets' meta.json as ``map_file``).
     """
     from momo_rl.envs.costs import obstacle_distance, risk_cost
-    from momo_rl.envs.maps import map_path
 
     def make_simulator(n: int) -> Any:
         from policies.goal_env import PointSimulator
@@ -205,21 +223,6 @@ def point_spec(grid_map: Any, gym_id: str | None = None, source: str | Path | No
 
         draw_map(ax, grid_map)
 
-    def dataset_metadata(config: Any) -> dict[str, Any]:
-        try:
-            map_file: str | None = str(map_path(source if source is not None else grid_map.name))
-        except FileNotFoundError:
-            map_file = None
-        return {
-            "map": grid_map.name,
-            "map_file": map_file,
-            "map_spec": {"cell_size": grid_map.cell_size, "theta": grid_map.theta, "cost": grid_map.cost,
-                         "shape": list(grid_map.shape)},
-            "theta": grid_map.theta,
-            "risk_weights": [float(w) for w in config.risk_weights],
-            "risk_level_meaning": "index into risk_weights (w_Δ of the grid Q-iteration reward)",
-        }
-
     return EnvSpec(
         name=grid_map.name,
         obs_dim=4,
@@ -234,7 +237,7 @@ def point_spec(grid_map: Any, gym_id: str | None = None, source: str | Path | No
         make_collect_config=lazy("policies.collect:CollectConfig"),
         make_tracker=make_tracker,
         draw=draw,
-        dataset_metadata=dataset_metadata,
+        dataset_metadata=lambda config: point_metadata(grid_map, source, config),
         plot_index=(0, 1),
         gym_id=gym_id,
         world=grid_map,

@@ -284,6 +284,32 @@ class DroneCircleEnv(gymnasium.Env):
 # ----------------------------------------------------------------------------------------- spec
 
 
+def draw_world(ax: Any, world: DroneWorld = DRONE) -> None:
+    """Top view: the column (filled), the radius where δ reaches 1 (dotted), the world's edge."""
+    import matplotlib.patches as patches
+
+    for radius, style in ((world.cost_radius, ":"), (world.world_radius, "-")):
+        ax.add_patch(patches.Circle((0, 0), radius, fill=False, ls=style, color="0.5"))
+    ax.add_patch(patches.Circle((0, 0), world.theta, color="0.2"))
+    lim = world.world_radius * 1.05
+    ax.set_xlim(-lim, lim)
+    ax.set_ylim(-lim, lim)
+    ax.set_aspect("equal")
+
+
+def dataset_metadata(config: Any, world: DroneWorld = DRONE) -> dict[str, Any]:
+    """What a Drone dataset's meta.json records about the world and its risk levels."""
+    return {
+        "map": "drone",
+        "world": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(world).items()},
+        "theta": world.theta,
+        "observation_layout": list(OBS_LAYOUT),
+        "orbit_radii": [float(r) for r in config.orbit_radii],
+        "risk_level_meaning": "index into orbit_radii (target orbit radius around the column, m)",
+        "recording": {"physics_dt": PHYSICS_DT, "substeps": SUBSTEPS, "control_hz": 1 / PHYSICS_DT},
+    }
+
+
 def drone_spec(world: DroneWorld = DRONE) -> Any:
     """The registered ``drone`` EnvSpec."""
     from momo_rl.envs.base import EnvSpec, lazy
@@ -303,28 +329,6 @@ def drone_spec(world: DroneWorld = DRONE) -> Any:
 
         return DroneWaypointFollower(n, world)
 
-    def draw(ax: Any) -> None:  # top view: the column, the cost's rings, the world's edge
-        import matplotlib.patches as patches
-
-        for radius, style in ((world.cost_radius, ":"), (world.world_radius, "-")):
-            ax.add_patch(patches.Circle((0, 0), radius, fill=False, ls=style, color="0.5"))
-        ax.add_patch(patches.Circle((0, 0), world.theta, color="0.2"))
-        lim = world.world_radius * 1.05
-        ax.set_xlim(-lim, lim)
-        ax.set_ylim(-lim, lim)
-        ax.set_aspect("equal")
-
-    def dataset_metadata(config: Any) -> dict[str, Any]:
-        return {
-            "map": "drone",
-            "world": {k: list(v) if isinstance(v, tuple) else v for k, v in asdict(world).items()},
-            "theta": world.theta,
-            "observation_layout": list(OBS_LAYOUT),
-            "orbit_radii": [float(r) for r in config.orbit_radii],
-            "risk_level_meaning": "index into orbit_radii (target orbit radius around the column, m)",
-            "recording": {"physics_dt": PHYSICS_DT, "substeps": SUBSTEPS, "control_hz": 1 / PHYSICS_DT},
-        }
-
     return EnvSpec(
         name="drone",
         obs_dim=OBS_DIM,
@@ -338,8 +342,8 @@ def drone_spec(world: DroneWorld = DRONE) -> Any:
         collect=collect,
         make_collect_config=lazy("policies.drone_collect:DroneCollectConfig"),
         make_tracker=make_tracker,
-        draw=draw,
-        dataset_metadata=dataset_metadata,
+        draw=lambda ax: draw_world(ax, world),
+        dataset_metadata=lambda config: dataset_metadata(config, world),
         plot_index=(0, 1),
         gym_id="momo_rl/DroneCircle-v0",
         world=world,
