@@ -1,6 +1,7 @@
 # Drone (Crazyflie 2-class quadrotor orbiting a column), full size: the paper's dataset table lists
 # 4 risk levels, 7,200 trajectories, 2.04M transitions (here 7,200 x 300 recorded steps = 2.16M).
 # Generate: python datasets/generate.py --config configs/datasets/drone.yaml
+# Measured with workers=1: 244 CPU-seconds (≈ 4 min of one core; docs/environments.md), 1.7 GB peak.
 map: drone                 # the registered EnvSpec (momo_rl/envs/drone.py)
 out: data/drone
 seed: 0
