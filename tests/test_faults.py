@@ -322,7 +322,7 @@ def test_train_repr_killed_by_sigkill_resumes_bitwise(dataset, tmp_path):
     assert a.step == b.step and _same_tensors(a.state, b.state) == []
 
 
-def test_train_tracker_killed_by_sigkill_resumes_bitwise(tmp_path):
+def test_train_tracker_killed_by_sigkill_resumes_bitwise(tmp_path, capsys):
     part, full = tmp_path / "part", tmp_path / "full"
     cmd = [sys.executable, str(ROOT / "train_tracker.py"), *TRACKER, f"out={part}", "steps=1440"]
     _kill_when(cmd, lambda: bool(list_checkpoints(part)))
@@ -333,6 +333,9 @@ def test_train_tracker_killed_by_sigkill_resumes_bitwise(tmp_path):
     assert killed_at < 1440 and a.step == b.step == 1440
     assert _same_tensors(a.state, b.state) == [] and a.rng["torch"].equal(b.rng["torch"])
     assert len(list((part / "replay").iterdir())) == 1  # one buffer on disk, the latest checkpoint's
+    capsys.readouterr()
+    assert run_cli(train_tracker.main, [*TRACKER, f"out={part}", "steps=1440", "resume=true"]) == 2
+    assert "already at 1440 >= steps=1440" in one_error_line(capsys)  # a finished run: raise steps
 
 
 def test_generation_killed_mid_write_leaves_no_dataset_and_its_partial_is_removed(tmp_path):
