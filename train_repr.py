@@ -36,6 +36,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
+from momo_rl import distributed
 from momo_rl.checkpoint import (
     DATASET_ENV,
     REPRESENTATION_KIND,
@@ -259,6 +260,12 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
         torch.set_num_threads(cfg.threads)
     torch.set_flush_denormal(cfg.flush_denormal)
     device = torch.device(cfg.device)
+    # launched by torchrun (WORLD_SIZE > 1): this rank's share of each global batch (momo_rl.distributed)
+    dist_ctx = distributed.setup(cfg.device)
+    if dist_ctx is not None:
+        distributed.check_supported(cfg.model.kind, cfg.batch_size, dist_ctx.world_size)
+        device = dist_ctx.device
+    is_main = dist_ctx is None or dist_ctx.is_main
     seed_everything(cfg.seed)
 
     # ---- data
@@ -268,9 +275,12 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     if cfg.model.obs_dim != obs_dim:
         cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, obs_dim=obs_dim))
     run_dir = resolve_run_dir(cfg)
-    resume_from = prepare_run_dir(run_dir, cfg)
+    resume_from = prepare_run_dir(run_dir, cfg) if is_main else None
     config_dict = to_dict(cfg)
-    atomic_write_json(run_dir / "config.json", config_dict)
+    if is_main:
+        atomic_write_json(run_dir / "config.json", config_dict)
+    if dist_ctx is not None:  # the other ranks resume from what rank 0 found, once its directory is ready
+        resume_from = dist_ctx.broadcast_object(resume_from)
 
     # ---- model, norm dual, optimiser
     model = make_representation(cfg.model, device=device)
@@ -292,7 +302,9 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     # the environment the data comes from: evaluate accepts this checkpoint on any dataset of it
     env_identity = dataset_env(dataset.meta, obs_dim)
 
-    def save(step: int) -> Path:
+    def save(step: int) -> Path | None:
+        if not is_main:  # one writer: every rank holds the same weights
+            return None
         path = save_checkpoint(
             checkpoint_path(run_dir, step), kind=REPRESENTATION_KIND, step=step, config=config_dict,
             state={"model": model, "dual": dual, **({"optimizer": optimizer} if optimizer else {})},
@@ -337,15 +349,21 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
                                              cfg.loss.convention, cfg.loss.negatives_group, cfg.loss.bf16)
         return loss + dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
 
+    if dist_ctx is not None:
+        dist_ctx.broadcast_parameters([model, dual])  # identical starting points on every rank
+        loss_fn = distributed.objective_fn(model, dual, dist_ctx, cfg.loss)  # this rank's share
+    grad_params = [p for g in groups for p in g["params"]]
     step_loss = torch.compile(loss_fn, mode=cfg.compile_mode) if cfg.compile else loss_fn
-    writer, metrics_file = open_metrics(run_dir / "metrics.csv", step)
-    wandb_run = start_wandb(cfg, run_dir)
+    # ranks other than 0 log into the void: rank 0 logs the global batch's statistics
+    writer, metrics_file = open_metrics(run_dir / "metrics.csv" if is_main else Path(os.devnull), step)
+    wandb_run = start_wandb(cfg, run_dir) if is_main else None
 
     # ---- training loop
     model.train()
     sums = torch.zeros(3, device=device)  # loss, accuracy, l2 summed over the logging window
     window_start, window_steps, t0 = time.perf_counter(), 0, time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=step, disable=not cfg.progress, desc=f"{kind}", dynamic_ncols=True)
+    bar = tqdm(total=cfg.steps, initial=step, disable=not (cfg.progress and is_main), desc=f"{kind}",
+               dynamic_ncols=True)
     steps_this_call = 0
     with StopRequest() as stop:
         while step < cfg.steps:
@@ -353,6 +371,8 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
             objective, logged = step_loss(batch)
             optimizer.zero_grad(set_to_none=True)
             objective.backward()
+            if dist_ctx is not None:  # summed over ranks: one process's gradient; any rank's stop stops all
+                stop.requested = dist_ctx.all_reduce_gradients(grad_params, stop.requested)
             if cfg.grad_clip > 0:
                 torch.nn.utils.clip_grad_norm_(clipped, cfg.grad_clip)
             optimizer.step()
@@ -385,6 +405,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
             if stop.requested or (stop_after is not None and steps_this_call >= stop_after):
                 bar.close()
                 metrics_file.close()
+                distributed.teardown(dist_ctx)
                 return run_dir
 
     bar.close()
@@ -393,7 +414,9 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
         save(step)
     if wandb_run is not None:
         wandb_run.finish()
-    print(f"trained {kind} for {step} steps → {run_dir}")
+    distributed.teardown(dist_ctx)
+    if is_main:
+        print(f"trained {kind} for {step} steps → {run_dir}")
     return run_dir
 
 
