@@ -338,6 +338,15 @@ def test_train_tracker_killed_by_sigkill_resumes_bitwise(tmp_path, capsys):
     assert "already at 1440 >= steps=1440" in one_error_line(capsys)  # a finished run: raise steps
 
 
+def test_train_tracker_resumed_after_a_clean_finish_matches_one_long_run(tmp_path):
+    part, full = tmp_path / "part", tmp_path / "full"
+    assert run_cli(train_tracker.main, [*TRACKER, f"out={part}", "steps=480"]) == 0  # evaluates, tracker.pt
+    assert run_cli(train_tracker.main, [*TRACKER, f"out={part}", "steps=960", "resume=true"]) == 0
+    assert run_cli(train_tracker.main, [*TRACKER, f"out={full}", "steps=960"]) == 0
+    a, b = load_checkpoint(full), load_checkpoint(part)
+    assert a.step == b.step == 960 and _same_tensors(a.state, b.state) == []
+
+
 def test_generation_killed_mid_write_leaves_no_dataset_and_its_partial_is_removed(tmp_path):
     out = tmp_path / "tiny"
     code = textwrap.dedent(f"""
