@@ -62,6 +62,7 @@ from momo_rl.io import (
     check_overwrite,
     hold_lock,
     mark_output,
+    remove_temporaries,
 )
 from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
 from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
@@ -141,6 +142,7 @@ def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
     check_output_path(run_dir)  # not a file, `.` or a parent of the working directory
     if run_dir.exists() and any(run_dir.iterdir()):
         if cfg.resume:
+            remove_temporaries(run_dir)  # a killed run's half-written checkpoint (we hold the lock)
             return latest_checkpoint(run_dir)
         if not cfg.overwrite:
             raise ExistsError(f"{run_dir} already holds a run (pass resume=true to continue it or "

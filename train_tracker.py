@@ -40,6 +40,7 @@ from momo_rl.io import (
     check_overwrite,
     hold_lock,
     mark_output,
+    remove_temporaries,
 )
 from policies.tracker_config import TrackerConfig
 
@@ -162,6 +163,7 @@ def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, 
         out.mkdir(parents=True, exist_ok=True)
         mark_output(out, PROGRAM)
     else:
+        remove_temporaries(out)  # a killed run's half-written checkpoint or replay buffer
         run.restore(ckpt, resume_from)
     return run.loop()
 

@@ -255,6 +255,28 @@ def remove_stale_partials(path: str | Path, started_before: float | None = None)
     return removed
 
 
+def remove_temporaries(directory: str | Path) -> list[Path]:
+    """Delete what killed atomic writes left *inside* a run directory: ``.*.tmp`` files (checkpoints,
+    JSON) and ``.*.partial`` / ``.*.old-*`` entries (replay buffers), at any depth.
+
+    Call it holding :func:`hold_lock` on ``directory``: only the lock holder writes there, so every such
+    temporary belongs to a writer that is gone. Returns what was removed.
+    """
+    removed: list[Path] = []
+    for root, dirs, files in os.walk(directory):
+        for name in [*files, *dirs]:
+            if fnmatch.fnmatchcase(name, ".*.tmp") or fnmatch.fnmatchcase(name, ".*.partial") \
+                    or fnmatch.fnmatchcase(name, ".*.old-*"):
+                stale = Path(root) / name
+                if stale.is_dir() and not stale.is_symlink():
+                    shutil.rmtree(stale, ignore_errors=True)
+                    dirs.remove(name)
+                else:
+                    stale.unlink(missing_ok=True)
+                removed.append(stale)
+    return removed
+
+
 # ----------------------------------------------------------------------------- one writer per output
 
 

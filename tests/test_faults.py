@@ -316,7 +316,9 @@ def test_train_repr_killed_by_sigkill_resumes_bitwise(dataset, tmp_path):
     cmd = [sys.executable, str(ROOT / "train_repr.py"), *args, f"out_dir={part}", "steps=100000"]
     _kill_when(cmd, lambda: bool(list_checkpoints(part)))
     total = f"steps={list_checkpoints(part)[-1][0] + 17}"  # on past wherever the kill landed
+    (part / "checkpoints" / ".step_000099999.pt.x1.tmp").write_bytes(b"half")  # a kill mid-write leaves it
     assert repr_cli([*args, f"out_dir={part}", total, "resume=true"]) == 0
+    assert not list((part / "checkpoints").glob(".*.tmp"))
     assert repr_cli([*args, f"out_dir={full}", total]) == 0
     a, b = load_checkpoint(full), load_checkpoint(part)
     assert a.step == b.step and _same_tensors(a.state, b.state) == []
@@ -327,12 +329,15 @@ def test_train_tracker_killed_by_sigkill_resumes_bitwise(tmp_path, capsys):
     cmd = [sys.executable, str(ROOT / "train_tracker.py"), *TRACKER, f"out={part}", "steps=1440"]
     _kill_when(cmd, lambda: bool(list_checkpoints(part)))
     killed_at = list_checkpoints(part)[-1][0]
+    (part / "checkpoints" / ".step_000009999.pt.x1.tmp").write_bytes(b"half")  # as a kill mid-write leaves
+    (part / "replay" / ".step_000009999.1-x2.partial").mkdir()
     assert run_cli(train_tracker.main, [*TRACKER, f"out={part}", "steps=1440", "resume=true"]) == 0
     assert run_cli(train_tracker.main, [*TRACKER, f"out={full}", "steps=1440"]) == 0
     a, b = load_checkpoint(full), load_checkpoint(part)
     assert killed_at < 1440 and a.step == b.step == 1440
     assert _same_tensors(a.state, b.state) == [] and a.rng["torch"].equal(b.rng["torch"])
     assert len(list((part / "replay").iterdir())) == 1  # one buffer on disk, the latest checkpoint's
+    assert not list((part / "checkpoints").glob(".*.tmp"))  # the killed writer's temporaries are gone
     capsys.readouterr()
     assert run_cli(train_tracker.main, [*TRACKER, f"out={part}", "steps=1440", "resume=true"]) == 2
     assert "already at 1440 >= steps=1440" in one_error_line(capsys)  # a finished run: raise steps
