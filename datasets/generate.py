@@ -31,6 +31,7 @@ from tqdm import tqdm
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
 from momo_rl.cli_errors import run_cli
 from momo_rl.config import parse_config, split_argv, to_dict
+from momo_rl.data import shards
 from momo_rl.data.dataset import DATASET_FILES, DATASET_PROGRAM, load_dataset, write_dataset
 from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
@@ -50,6 +51,10 @@ class GenerateConfig:
     held_fraction: float = 0.1  # held-out trajectories per risk level (the planner's decoding support)
     scaler_from: str | None = None  # a checkpoint or dataset whose fitted Δ scaler labels this dataset
     collect: CollectConfig = field(default_factory=CollectConfig)
+    # sharded generation (momo_rl/data/shards.py): "i/N" collects part i of N, unlabelled, into out;
+    # merge_shards="a,b,..." labels the merged parts into the dataset the one-process run writes
+    shard: str = ""
+    merge_shards: str = ""
 
     def validate(self) -> None:
         if not 0.0 < self.alpha < 1.0:
@@ -59,6 +64,10 @@ class GenerateConfig:
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
         self.collect.validate()
+        if self.shard:
+            shards.parse_shard(self.shard)
+            if self.merge_shards:
+                raise ValueError("shard= and merge_shards= exclude each other: make the parts, then merge")
 
 
 def fitted_scaler(source: str, alpha: float) -> DeltaScaler:
@@ -112,6 +121,8 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     if out.exists() and not cfg.overwrite:
         raise ExistsError(f"{out} already exists; pass overwrite=true to replace it")
     spec = spec_for_map(cfg.map)  # fails early on an unknown environment or a malformed map
+    if cfg.shard:  # one deterministic part of the collection, labelled only after the merge
+        return shards.generate_shard(cfg, spec)
     scaler = fitted_scaler(cfg.scaler_from, cfg.alpha) if cfg.scaler_from else cfg.scaler
     torch.set_num_threads(1)  # the collector is numpy/MuJoCo; keep torch from competing for the cores
 
@@ -123,7 +134,8 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
         disable=not show_progress,
         file=sys.stderr,
     ) as bar:
-        transitions, risk_level, stats = spec.collect(
+        collect = shards.merged_collection(cfg, spec) if cfg.merge_shards else spec.collect
+        transitions, risk_level, stats = collect(
             cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update
         )
     collect_s = time.perf_counter() - t0
