@@ -187,7 +187,7 @@ def indexed_timings(planner: MoMoPlanner, start: torch.Tensor, goal: torch.Tenso
     fresh = iter(fresh_deltas(args.cold_runs + 1, seed))
     planner.plan(start, goal, next(fresh))  # first-call overheads, as for the exact path
     cold = [timed(lambda: planner.plan(start, goal, next(fresh)), device) for _ in range(args.cold_runs)]
-    warm = median_ms(lambda: planner.plan(start, goal, 0.5), device, args.repeats)
+    warm = median_ms(lambda: planner.plan(start, goal, 0.537), device, args.repeats)  # not a grid value
     return {
         "backend": index._point(index.grid[0]).backend,
         "grid_size": len(index.grid),
