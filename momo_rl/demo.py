@@ -119,7 +119,7 @@ def _script(relative: str) -> ModuleType:
 
 
 def closed_loop_available() -> bool:
-    return importlib.util.find_spec("momo_rl.evaluation.closed_loop") is not None
+    return True  # kept for callers; the closed loop ships with the library
 
 
 def finished_demo(out: Path, recipe: str, retrain: bool) -> dict[str, Any] | None:
@@ -234,28 +234,31 @@ def run_evaluation(out: Path, dataset: Path, momo: Path, tracker: Path | None, r
 
 
 def summarize(metrics: dict[str, Any], method: str = "momo") -> dict[str, Any]:
-    """The demo's headline numbers: open-loop ΔC, ρ, R_norm and plan cost per Δ; closed-loop realised
-    CVaR and success per Δ, Spearman(Δ, CVaR), Spearman(Δ, steps) per tracker."""
+    """The demo's headline numbers: open-loop path-CVaR ρ and ΔC, route choice per Δ, the paper's ΔC, ρ,
+    R_norm; closed-loop realised CVaR and success per Δ with the fixed-plan control, per tracker and
+    execution layer."""
     entry = metrics["methods"][method]
     seed = entry["seeds"][0]
     out: dict[str, Any] = {
         "open_loop": {
+            "path_cvar_rho": entry["seed_averaged"]["path_cvar"]["spearman_rho"],
+            "path_delta_c": entry["seed_averaged"]["path_cvar"]["delta_c"],
             **{k: entry["summary"].get(k) for k in ("delta_c", "spearman_rho", "r_norm")},
-            "plan_cost_by_delta": {k: v["mean"] for k, v in seed["cost_by_delta"].items()},
+            "path_cvar_by_delta": {k: v["mean"] for k, v in seed["path"]["cvar"]["cost_by_delta"].items()},
+            "safe_route_by_delta": (seed.get("routes") or {}).get("safe_route_frac"),
         },
         "closed_loop": None,
     }
     closed = (metrics.get("closed_loop") or {}).get("methods", {}).get(method)
     if closed:
         out["closed_loop"] = {
-            tracker: {
+            f"{tracker}/{layer}": {
                 "realized_cvar_by_delta": {k: v["mean"] for k, v in s["realized_cvar"]["by_delta"].items()},
                 "success_by_delta": {k: v["rate"] for k, v in s["success_by_delta"].items()},
-                "spearman_delta_cvar": s.get("spearman_delta_cvar"),
-                "spearman_delta_steps": s.get("spearman_delta_steps"),
-                "min_success": s.get("min_success"),
+                **{k: s.get(k) for k in ("spearman_delta_cvar", "spearman_delta_steps", "min_success",
+                                         "control_fixed_plan_rho")},
             }
-            for tracker, s in closed.items()
+            for tracker, per_layer in closed.items() for layer, s in per_layer.items()
         }
     return out
 
@@ -267,17 +270,23 @@ def _f(x: float | None) -> str:
 def format_summary(summary: dict[str, Any]) -> str:
     ol = summary["open_loop"]
     lines = [
-        f"open loop (MoMo): ΔC={_f(ol['delta_c'])}  ρ={_f(ol['spearman_rho'])}  R_norm={_f(ol['r_norm'])}",
-        "  plan cost by Δ: " + "  ".join(f"{k}:{_f(v)}" for k, v in ol["plan_cost_by_delta"].items()),
+        f"open loop (MoMo): path-CVaR ρ={_f(ol['path_cvar_rho'])}  path ΔC={_f(ol['path_delta_c'])}  "
+        f"(paper's waypoint sum: ΔC={_f(ol['delta_c'])} ρ={_f(ol['spearman_rho'])} "
+        f"R_norm={_f(ol['r_norm'])})",
+        "  path CVaR by Δ: " + "  ".join(f"{k}:{_f(v)}" for k, v in ol["path_cvar_by_delta"].items()),
     ]
+    if ol.get("safe_route_by_delta"):
+        lines.append("  route queries on the safe route, by Δ: "
+                     + "  ".join(f"{k}:{v:.0%}" for k, v in ol["safe_route_by_delta"].items()))
     if summary["closed_loop"] is None:
-        lines.append("closed loop: not run (momo_rl.evaluation.closed_loop is not available yet)")
+        lines.append("closed loop: not run")
         return "\n".join(lines)
-    for tracker, s in summary["closed_loop"].items():
-        lines.append(f"closed loop, tracker {tracker}: "
+    for name, s in summary["closed_loop"].items():
+        lines.append(f"closed loop, tracker/layer {name}: "
                      f"Spearman(Δ, realised CVaR)={_f(s['spearman_delta_cvar'])}  "
                      f"Spearman(Δ, steps)={_f(s['spearman_delta_steps'])}  "
-                     f"min success={_f(s['min_success'])}")
+                     f"min success={_f(s['min_success'])}  "
+                     f"fixed-plan control ρ={_f(s['control_fixed_plan_rho'])}")
         per_delta = (f"{k}: {_f(c)}/{_f(s['success_by_delta'].get(k))}"
                      for k, c in s["realized_cvar_by_delta"].items())
         lines.append("  Δ: realised CVaR / success  " + "  ".join(per_delta))

@@ -14,14 +14,14 @@ from momo_rl.config import to_dict
 from momo_rl.data.cvar import cvar
 from momo_rl.envs.costs import risk_cost
 from momo_rl.envs.maps import load_map
-from momo_rl.evaluation.closed_loop import (
-    ClosedLoopConfig,
+from momo_rl.evaluation.closed_loop import summarize_closed_loop
+from momo_rl.evaluation.rollouts import (
     PDTracker,
+    RolloutConfig,
     Rollouts,
     WaypointFollower,
     make_tracker,
     roll_out,
-    summarize_closed_loop,
 )
 from policies.goal_env import GoalEnvConfig, make_goal_env
 from policies.sac import TRACKER_KIND, SACConfig, TrackerConfig, make_actor
@@ -66,7 +66,7 @@ def plans(*waypoints):
 
 
 def test_pd_follows_waypoints_in_order_to_the_goal(room):
-    cfg = ClosedLoopConfig(switch_radius=0.2, goal_radius=0.2, max_steps=600)
+    cfg = RolloutConfig(switch_radius=0.2, goal_radius=0.2, max_steps=600)
     r = roll_out(PDTracker(), room, *plans(HUG, CLEAR), cfg=cfg)
     assert r.success.all()
     assert (r.steps < cfg.max_steps).all()
@@ -81,7 +81,7 @@ def test_pd_follows_waypoints_in_order_to_the_goal(room):
 
 
 def test_costs_are_the_env_costs_and_hugging_costs_more(room):
-    r = roll_out(PDTracker(), room, *plans(HUG, CLEAR), cfg=ClosedLoopConfig(max_steps=600))
+    r = roll_out(PDTracker(), room, *plans(HUG, CLEAR), cfg=RolloutConfig(max_steps=600))
     grid_map = load_map(room.map)
     for b in range(2):
         n = int(r.steps[b])
@@ -95,7 +95,7 @@ def test_costs_are_the_env_costs_and_hugging_costs_more(room):
 
 def test_step_budget_moves_past_an_unreachable_waypoint(room):
     # The second waypoint sits inside the block: only the step budget gets the agent past it.
-    cfg = ClosedLoopConfig(waypoint_steps=40, max_steps=600)
+    cfg = RolloutConfig(waypoint_steps=40, max_steps=600)
     r = roll_out(PDTracker(), room, *plans([(-1.0, 1.0), (0.0, 0.0), (1.0, 1.0)]), cfg=cfg)
     assert bool(r.success[0])
     stuck = (r.waypoint_index[0] == 1).sum()
@@ -104,7 +104,7 @@ def test_step_budget_moves_past_an_unreachable_waypoint(room):
 
 def test_waypoints_already_inside_the_radius_are_passed_in_one_step(room):
     # A padded plan (its last waypoint repeated) loses no steps on the copies.
-    cfg = ClosedLoopConfig(max_steps=600)
+    cfg = RolloutConfig(max_steps=600)
     r = roll_out(PDTracker(), room, *plans([CLEAR[0], CLEAR[0], CLEAR[0], CLEAR[1]]), cfg=cfg)
     idx = r.waypoint_index[0, : int(r.steps[0])]
     assert bool(r.success[0])
@@ -189,7 +189,7 @@ def test_bad_plans_are_rejected(room):
         roll_out(PDTracker(), room, start, waypoints[0], goal)
     with pytest.raises(ValueError, match="free cell"):
         roll_out(PDTracker(), room, torch.tensor([[0.0, 0.0]]), waypoints, goal)
-    assert np.isfinite(ClosedLoopConfig().alpha)
+    assert np.isfinite(RolloutConfig().alpha)
 
 
 class QueryPair(SimpleNamespace):
@@ -197,70 +197,66 @@ class QueryPair(SimpleNamespace):
         return len(self.start)
 
 
-def test_evaluate_hook_reports_every_method_and_tracker(room, tmp_path):
-    from argparse import Namespace
-
-    from momo_rl.evaluation.cli import EvaluationError
-    from momo_rl.evaluation.closed_loop import evaluate
-
-    deltas = [0.0, 1.0]
-    hug_then_clear = np.array([[HUG, CLEAR]] * 2, dtype=np.float32)  # [Q=2, K=2, n=3, 2]
-    plans = np.concatenate([hug_then_clear, np.zeros_like(hug_then_clear)], -1)  # observations [x, y, 0, 0]
-    obs = lambda xy: torch.tensor([[*xy, 0.0, 0.0]] * 2)  # noqa: E731
-    args = Namespace(tracker=[], bootstrap=50, seed=0, plot_queries=1, switch_radius=0.25, waypoint_steps=100,
-                     goal_radius=0.25, max_steps=600, refine=False)
-    context = SimpleNamespace(
-        args=args, dataset=SimpleNamespace(meta={"alpha": 0.9}), grid_map=load_map(room.map),
-        queries=QueryPair(start=obs(START), goal=obs(GOAL)), deltas=deltas,
-        results={"momo": [SimpleNamespace(plans=plans)]}, out_dir=tmp_path, device="cpu")
-    report = evaluate(context)
-    pd = report["methods"]["momo"]["pd"]
-    assert pd["min_success"] == 1.0
-    assert pd["spearman_delta_cvar"] == pytest.approx(-1.0)  # Δ = 0 got the hugging plan here
-    assert report["table"]["momo"]["pd"]["min_success"] == 1.0
-    assert report["protocol"]["alpha"] == 0.9
-    assert (tmp_path / "closed_loop.npz").exists() and (tmp_path / "closed_loop_curves.png").exists()
-    with np.load(tmp_path / "closed_loop.npz") as f:
-        assert f["momo/pd/positions"].shape[0] == 4
-    args.tracker = [str(tmp_path / "missing.pt")]
-    with pytest.raises(EvaluationError, match="missing.pt"):
-        evaluate(context)
 
 
-def test_evaluate_hook_repairs_a_plan_through_the_block(room, tmp_path):
-    from argparse import Namespace
+def _context(room_map, results, deltas, tmp_path, dataset=None, routes=None):
+    from momo_rl.evaluation.closed_loop import ClosedLoopInputs
 
-    from momo_rl.evaluation.cli import EvaluationError
-    from momo_rl.evaluation.closed_loop import evaluate
-
-    through = np.array([[[(-1.0, 0.0, 0, 0), (1.0, 0.0, 0, 0)]]], dtype=np.float32)  # [Q=1, K=1, n=2, 4]
-    over = np.array([(-1.0, 0.0), (-1.0, 1.25), (1.0, 1.25), (1.0, 0.0)])  # a demonstration over the block
-    pieces = [np.linspace(a, b, 20, endpoint=False) for a, b in zip(over[:-1], over[1:])]
-    xy = np.concatenate([*pieces, over[-1:]])
-    demo = torch.tensor(np.concatenate([xy, np.zeros_like(xy)], 1), dtype=torch.float32)
-    td = {"observation": demo, "delta": torch.full((len(demo), 1), 0.5),
-          "episode": torch.zeros(len(demo), dtype=torch.long)}
-    dataset = SimpleNamespace(meta={"alpha": 0.9}, td=td)
-    args = Namespace(tracker=[], bootstrap=20, seed=0, plot_queries=0, switch_radius=0.25, waypoint_steps=100,
-                     goal_radius=0.25, max_steps=400)
     obs = lambda xy: torch.tensor([[*xy, 0.0, 0.0]])  # noqa: E731
-    context = SimpleNamespace(
-        args=args, dataset=dataset, grid_map=load_map(room.map), queries=QueryPair(start=obs(START),
-        goal=obs(GOAL)), deltas=[0.5], results={"momo": [SimpleNamespace(plans=through)]}, out_dir=tmp_path,
-        device="cpu")
-    report = evaluate(context)
-    assert report["refine"]["momo"]["plans_blocked_before"] == {"0.5": 1.0}
-    assert report["refine"]["momo"]["plans_blocked_after"] == {"0.5": 0.0}
-    assert report["methods"]["momo"]["pd"]["min_success"] == 1.0
-    with np.load(tmp_path / "closed_loop.npz") as f:
-        assert f["momo/pd/positions"][0, :, 1].max() > 1.0  # it went over the block, as demonstrated
-        assert f["momo/pd/contact_steps"][0] == 0
-    assert report["protocol"]["refine"]["radius"] == 0.5 and report["protocol"]["refine"]["max_radius"] == 1.0
-    # the repair's settings come from the flags: with no clearance asked for, no leg needs repair
-    args.refine_clearance, args.refine_radius, args.refine_max_radius = 0.0, 0.3, 0.0
-    report = evaluate(context)
-    assert report["protocol"]["refine"]["radius"] == 0.3 and report["protocol"]["refine"]["max_radius"] == 0
-    assert report["refine"]["momo"]["plans_blocked_before"] == {"0.5": 0.0}
-    args.refine_radius = -1.0
-    with pytest.raises(EvaluationError, match="radius"):
-        evaluate(context)
+    setup = SimpleNamespace(grid_map=room_map, queries=QueryPair(start=obs(START), goal=obs(GOAL)),
+                            deltas=deltas, plan_index=(0, 1), routes=routes, dataset=dataset,
+                            support=None if dataset is None else torch.arange(len(dataset.td["delta"])))
+    return ClosedLoopInputs(setup, results, tmp_path, "cpu")
+
+
+def test_closed_loop_reports_each_layer_with_its_controls(room, tmp_path):
+    from momo_rl.evaluation.closed_loop import ClosedLoopConfig, evaluate
+
+    room_map = load_map(room.map)
+    deltas = [0.0, 0.5, 1.0]
+    clear_mid_hug = np.array([[CLEAR, CLEAR, HUG]], dtype=np.float32)  # [Q=1, K=3, n=3, 2]
+    plans4 = np.concatenate([clear_mid_hug, np.zeros_like(clear_mid_hug)], -1)
+    same = np.repeat(plans4[:, 1:2], 3, axis=1)  # an "IvI": the same plan at every Δ
+    results = {"momo": [SimpleNamespace(plans=plans4, route_plans=None)],
+               "ivi": [SimpleNamespace(plans=same, route_plans=None)]}
+    cfg = ClosedLoopConfig(layers=("none", "grid_detour"), bootstrap=20,
+                           rollout=RolloutConfig(max_steps=600))
+    report = evaluate(_context(room_map, results, deltas, tmp_path), cfg)
+    for layer in ("none", "grid_detour"):
+        row = report["methods"]["momo"]["pd"][layer]
+        assert row["min_success"] == 1.0
+        assert row["spearman_delta_cvar"] > 0.5  # Δ = 1 got the plan hugging the block
+        assert row["control_fixed_plan_rho"] == 0.0  # the Δ = 0.5 plan alone: identical at every Δ
+        assert abs(report["methods"]["ivi"]["pd"][layer]["control_ivi_delta_c"]) < 1e-9
+    assert report["diagnostics"]["delta_matched_repair_as_layer"] is None  # needs a dataset
+    assert (tmp_path / "closed_loop_curves.png").exists()
+
+
+def test_fixed_plan_control_fails_a_layer_that_reads_the_preference(room, tmp_path):
+    """The Δ-matched repair (the earlier default) picks a demonstrated passage by Δ label: the fixed-plan
+    control must expose it, while the grid detour keeps the executed route identical at every Δ."""
+    from momo_rl.evaluation.closed_loop import ClosedLoopConfig, _Runner, fixed_plan_rho
+    from momo_rl.planning.execution import DeltaMatchedRepair, GridDetour
+    from momo_rl.planning.refine import Demonstrations
+
+    room_map = load_map(room.map)
+    deltas = [0.0, 0.5, 1.0]
+    through = np.array([[[(-1.0, 0.0, 0, 0), (1.0, 0.0, 0, 0)]] * 3], dtype=np.float32)  # [1, 3, 2, 4]
+    over_far = np.array([(-1.0, 0.0), (-1.0, 2.0), (1.0, 2.0), (1.0, 0.0)])  # wide berth: safe
+    over_near = np.array([(-1.0, 0.0), (-0.6, 0.75), (0.6, 0.75), (1.0, 0.0)])  # hugging: risky
+    demos = []
+    for corners in (over_far, over_near):
+        pieces = [np.linspace(a, b, 20, endpoint=False) for a, b in zip(corners[:-1], corners[1:])]
+        demos.append(np.concatenate([*pieces, corners[-1:]]))
+    xy = torch.tensor(np.concatenate(demos), dtype=torch.float32)
+    labels = torch.cat([torch.zeros(len(demos[0])), torch.ones(len(demos[1]))])
+    episode = torch.cat([torch.zeros(len(demos[0])), torch.ones(len(demos[1]))]).long()
+    runner = _Runner(_context(room_map, {}, deltas, tmp_path), ClosedLoopConfig(bootstrap=20),
+                     room)
+    tracker = PDTracker()
+    q = runner.setup.queries
+    repair = DeltaMatchedRepair(Demonstrations(xy, labels, episode), room_map)
+    reading = runner.summary(runner.execute(tracker, repair, q.start, through, q.goal), 1)
+    agnostic = runner.summary(runner.execute(tracker, GridDetour(room_map), q.start, through, q.goal), 1)
+    assert abs(fixed_plan_rho(reading, deltas)) > 0.3
+    assert fixed_plan_rho(agnostic, deltas) == 0.0

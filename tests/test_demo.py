@@ -51,14 +51,17 @@ def check_outputs(demo: dict) -> None:
     assert strict_json(out / "summary.json") == json.loads(json.dumps(summary))
     assert (out / "data" / "meta.json").exists() and (out / "repr" / "momo" / "checkpoints").is_dir()
     ol = summary["open_loop"]
-    assert set(ol["plan_cost_by_delta"]) == {"0", "0.5", "1"}
-    assert ol["delta_c"] == pytest.approx(ol["plan_cost_by_delta"]["1"] - ol["plan_cost_by_delta"]["0"])
+    assert set(ol["path_cvar_by_delta"]) == {"0", "0.5", "1"}
+    assert ol["path_delta_c"] == pytest.approx(ol["path_cvar_by_delta"]["1"] - ol["path_cvar_by_delta"]["0"])
+    assert set(ol["safe_route_by_delta"]) == {"0", "0.5", "1"}  # four obstacles has route queries
     if closed_loop_available():
         assert (out / "tracker" / "tracker.pt").exists()
-        assert set(summary["closed_loop"]) == {"sac", "pd"}
-        for tracker in summary["closed_loop"].values():
-            assert set(tracker["realized_cvar_by_delta"]) == {"0", "0.5", "1"}
-            assert all(0.0 <= r <= 1.0 for r in tracker["success_by_delta"].values())
+        assert set(summary["closed_loop"]) == {f"{t}/{layer}" for t in ("sac", "pd")
+                                               for layer in ("none", "grid_detour")}
+        for row in summary["closed_loop"].values():
+            assert set(row["realized_cvar_by_delta"]) == {"0", "0.5", "1"}
+            assert all(0.0 <= r <= 1.0 for r in row["success_by_delta"].values())
+            assert row["control_fixed_plan_rho"] == 0.0  # Δ-agnostic layers: the fixed plan stays flat
     else:
         assert summary["closed_loop"] is None
     assert summary["timings"]["total_s"] > 0

@@ -150,7 +150,8 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     )
     assert rc == 0, capsys.readouterr().err
     metrics = strict_json(out / "metrics.json")
-    assert set(metrics["methods"]) == {"momo", "ivi_sa", "pca_sa", "ivi"}
+    # retrieval: IvI's plans with Δ-labelled passages, a baseline that needs no checkpoint of its own
+    assert set(metrics["methods"]) == {"momo", "ivi_sa", "pca_sa", "ivi", "retrieval"}
     proto = metrics["protocol"]
     assert proto["deltas"] == pytest.approx([0, 0.25, 0.5, 0.75, 1]) and proto["n_waypoints"] == 8
     assert proto["queries"] == 6 and proto["map"] == MAP
@@ -158,7 +159,9 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
         seed0 = m["seeds"][0]
         assert len(seed0["cost_by_delta"]) == 5
         assert set(metrics["table"][name]) >= {"delta_c", "spearman_rho", "r_norm", "sse_ratio"}
-        assert m["loaded"][0]["dataset_hash_match"] is True
+        if name != "retrieval":
+            assert m["loaded"][0]["dataset_hash_match"] is True
+        assert m["summary"]["path_cvar_rho"] is None or -1 <= m["summary"]["path_cvar_rho"] <= 1
     # IvI is preference-agnostic: identical plans at every Δ, ΔC = 0, ρ undefined; its SSE ratio is 1.
     ivi = metrics["methods"]["ivi"]["seeds"][0]
     assert ivi["delta_c"] == 0.0 and ivi["spearman_rho"] is None and ivi["sse_ratio"] == pytest.approx(1.0)
@@ -169,7 +172,7 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     from momo_rl.envs.maps import load_map
 
     recomputed = np.asarray(risk_cost(plans["momo/seed0/plans"][..., :2], load_map(MAP))).sum(-1)
-    np.testing.assert_allclose(plans["momo/seed0/costs"], recomputed)
+    np.testing.assert_allclose(plans["momo/seed0/costs"], recomputed, rtol=1e-6)  # float32 recompute
     mean_at_0 = metrics["methods"]["momo"]["seeds"][0]["cost_by_delta"]["0"]["mean"]
     assert mean_at_0 == pytest.approx(recomputed[:, 0].mean())
     # Decoded waypoints are held-out states: every one of them is a row of the support.
@@ -262,7 +265,25 @@ def test_closed_loop_flag_hands_the_open_loop_plans_to_the_tracker_hook(workspac
     assert rc == 0
     closed = strict_json(out / "metrics.json")["closed_loop"]
     assert closed["protocol"]["queries"] == 2 and closed["protocol"]["deltas"] == [0.0, 1.0]
-    assert "pd" in closed["methods"]["momo"]
+    assert set(closed["methods"]["momo"]["pd"]) == {"none", "grid_detour"}
+    assert closed["methods"]["momo"]["pd"]["none"]["control_fixed_plan_rho"] == 0.0
+
+
+def test_queries_never_sit_in_the_decoding_support(workspace) -> None:
+    """Every row of a query trajectory is removed from D_held before decoding, so a plan cannot hand a
+    query its own demonstrated path."""
+    from momo_rl.envs.maps import load_map
+    from momo_rl.evaluation.open_loop import OpenLoopSetup
+    from momo_rl.evaluation.queries import sample_queries
+
+    held = load_dataset(workspace["data"], "held")
+    queries = sample_queries(held, 5, seed=0, min_length=5)
+    setup = OpenLoopSetup(held, load_map(MAP), queries, [0.0, 1.0])
+    support = set(setup.support.tolist())
+    for t in queries.trajectory:
+        start, length = int(held.traj["start"][t]), int(held.traj["length"][t])
+        assert support.isdisjoint(range(start, start + length))
+    assert len(support) == len(held) - int(queries.length.sum())
 
 
 @pytest.mark.skipif(torch.cuda.is_available(), reason="checks the message on a machine without CUDA")

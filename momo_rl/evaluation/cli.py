@@ -24,13 +24,11 @@ Writes, atomically, ``OUT/metrics.json`` (protocol, per-method per-seed metrics,
 from __future__ import annotations
 
 import argparse
-import importlib
 import math
 import platform
 import re
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -39,10 +37,10 @@ import torch
 
 from momo_rl.checkpoint import CheckpointError, check_dataset_env
 from momo_rl.checkpoint import map_name as _normalise_map
-from momo_rl.io import ExistsError, atomic_directory, atomic_write_json
+from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
 
 DEFAULT_RANGE_POINTS = 11
-CLOSED_LOOP_MODULE = "momo_rl.evaluation.closed_loop"
+PROGRAM = "evaluate"  # the name in the output folder's ownership marker
 
 
 class EvaluationError(ValueError):
@@ -107,9 +105,8 @@ def parse_named(items: Sequence[str]) -> list[tuple[str, str]]:
     return out
 
 
-def build_parser(with_closed_loop: bool = False) -> argparse.ArgumentParser:
-    """The command's parser; the closed-loop module's own options only with ``with_closed_loop`` (its
-    import pulls in the simulator and TorchRL envs, seconds that a plain open-loop run need not pay)."""
+def build_parser() -> argparse.ArgumentParser:
+    """The command's parser (open loop and closed loop flags)."""
     p = argparse.ArgumentParser(
         prog="evaluate",
         description="Open-loop planning metrics (ΔC, ρ, R_norm, waypoint SSE) and plots.",
@@ -161,34 +158,82 @@ def build_parser(with_closed_loop: bool = False) -> argparse.ArgumentParser:
         help="decode among a seeded random subset of N held-out states (default: all of them)",
     )
     p.add_argument("--plot-queries", type=int, default=4, help="queries drawn in the plan plots")
+    p.add_argument("--routes", default=None, metavar="FILE|none",
+                   help="route-choice queries (default: configs/routes/<map>.yaml when it exists; none: off)")
     p.add_argument("--device", default="cpu")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--no-verify", action="store_true", help="skip re-hashing the dataset files")
     p.add_argument("--out", required=True, metavar="DIR", help="output directory (refused if it exists)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
-    p.add_argument(
-        "--closed-loop",
-        action="store_true",
-        help=f"also run closed-loop rollouts ({CLOSED_LOOP_MODULE}); `evaluate --closed-loop --help` "
-        "lists their options",
-    )
-    if with_closed_loop:
-        closed_loop = _closed_loop_module()
-        if closed_loop is not None and hasattr(closed_loop, "add_arguments"):
-            closed_loop.add_arguments(p)
+    p.add_argument("--closed-loop", action="store_true",
+                   help="also execute the plans in the simulator (momo_rl.evaluation.closed_loop)")
+    _closed_loop_arguments(p)
     return p
 
 
-def _closed_loop_module() -> Any | None:
+def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
+    from momo_rl.evaluation.rollouts import RolloutConfig  # light: torch + torchrl, no simulator
+
+    g = parser.add_argument_group("closed loop (--closed-loop)")
+    g.add_argument("--tracker", action="append", default=[], metavar="[NAME=]PATH",
+                   help="SAC tracker checkpoint (train_tracker.py run dir or tracker.pt); repeatable. "
+                        "The PD controller is always evaluated too, as 'pd'")
+    g.add_argument("--layers", default="none,grid_detour", metavar="LIST",
+                   help="execution layers between planner and tracker, each reported with its controls: "
+                        "none (as decoded), grid_detour (default: both)")
+    g.add_argument("--closed-loop-methods", default="momo,ivi,retrieval", metavar="LIST",
+                   help="methods whose plans are executed (those present; default momo,ivi,retrieval)")
+    numeric = (
+        ("--switch-radius", float, "metres: next waypoint inside this distance"),
+        ("--waypoint-steps", int, "next waypoint after this many steps on one"),
+        ("--goal-radius", float, "metres: success inside this distance of the goal"),
+        ("--max-steps", int, "step budget per rollout"),
+        ("--lookahead", float, "metres: feed the tracker a carrot at most this far towards its waypoint"),
+    )
+    for flag, kind, help_text in numeric:  # each flag's dest is the RolloutConfig field it sets
+        g.add_argument(flag, type=kind, default=getattr(RolloutConfig, flag[2:].replace("-", "_")),
+                       help=help_text)
+
+
+def closed_loop_config(args: argparse.Namespace, alpha: float) -> Any:
+    """The typed closed-loop config the flags describe."""
+    from momo_rl.evaluation.closed_loop import ClosedLoopConfig
+    from momo_rl.evaluation.rollouts import RolloutConfig
+
+    rollout = RolloutConfig(switch_radius=args.switch_radius, waypoint_steps=args.waypoint_steps,
+                            goal_radius=args.goal_radius, max_steps=args.max_steps, lookahead=args.lookahead,
+                            alpha=alpha)
+    cfg = ClosedLoopConfig(
+        trackers=list(args.tracker), layers=tuple(x.strip() for x in args.layers.split(",") if x.strip()),
+        methods=tuple(x.strip() for x in args.closed_loop_methods.split(",") if x.strip()), rollout=rollout,
+        bootstrap=args.bootstrap, seed=args.seed, plot_queries=args.plot_queries)
     try:
-        return importlib.import_module(CLOSED_LOOP_MODULE)
-    except ModuleNotFoundError as e:
-        if e.name == CLOSED_LOOP_MODULE:
-            return None
-        raise
+        cfg.validate()
+    except ValueError as e:
+        raise EvaluationError(f"closed loop: {e}") from None
+    return cfg
 
 
 # -- loading and checking --------------------------------------------------------------------------------
+
+def _route_queries(spec: str, grid_map: Any, seed: int) -> Any:
+    """The route queries of a map name or route YAML (``configs/routes/``); None when there are none."""
+    from momo_rl.evaluation.paths import map_geometry
+    from momo_rl.evaluation.routes import load_routes, sample_route_queries
+
+    if spec == "none":
+        return None
+    try:
+        families = load_routes(spec)
+    except (ValueError, KeyError, OSError) as e:
+        raise EvaluationError(f"--routes {spec}: {e}") from None
+    if not families:
+        return None
+    try:
+        return sample_route_queries(families, map_geometry(grid_map).clearance, seed=seed)
+    except ValueError as e:
+        raise EvaluationError(f"route queries of {spec}: {e}") from None
+
 
 def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], source: str,
                                      obs_dim: int | None = None) -> dict[str, Any]:
@@ -229,22 +274,6 @@ def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, An
     return rep, info
 
 
-@dataclass
-class EvaluationContext:
-    """Everything the open-loop run prepared; handed to the closed-loop hook as is."""
-
-    args: argparse.Namespace
-    dataset: Any
-    grid_map: Any
-    queries: Any
-    deltas: list[float]
-    methods: dict[str, list[tuple[str, Any]]]
-    ivi: list[tuple[str, Any]]
-    results: dict[str, list[Any]]
-    out_dir: Path
-    device: str
-
-
 def _validate_args(args: argparse.Namespace) -> None:
     if not (args.checkpoint or args.checkpoints or args.ivi):
         raise EvaluationError(
@@ -263,20 +292,16 @@ def _validate_args(args: argparse.Namespace) -> None:
             raise EvaluationError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.plot_queries < 0:
         raise EvaluationError(f"--plot-queries must be >= 0, got {args.plot_queries}")
-    out = Path(args.out)
-    if out.exists() and not args.overwrite:
-        raise EvaluationError(f"--out {out} already exists; pass --overwrite to replace it")
-    if args.closed_loop and _closed_loop_module() is None:
-        raise EvaluationError(
-            f"--closed-loop needs {CLOSED_LOOP_MODULE} (the tracker work), which is not installed yet"
-        )
+    # refused before any work: `.`, a file, an existing folder without --overwrite, and a folder that
+    # holds anything evaluate did not write (its marker lists what it wrote)
+    check_overwrite(args.out, args.overwrite, PROGRAM, legacy=("metrics.json",))
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The whole command; raises ``EvaluationError`` (or the loaders' errors) on bad input."""
     from momo_rl.data.dataset import DatasetError, load_dataset
     from momo_rl.envs.maps import load_map
-    from momo_rl.evaluation.open_loop import evaluate_open_loop, table
+    from momo_rl.evaluation.open_loop import OpenLoopSetup, evaluate_open_loop, table
     from momo_rl.evaluation.queries import sample_queries
 
     _validate_args(args)
@@ -323,20 +348,13 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     queries = sample_queries(
         dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1, grid_map=grid_map, device=device
     )
-    report, results = evaluate_open_loop(
-        methods,
-        dataset,
-        grid_map,
-        queries,
-        deltas,
-        n_waypoints=args.waypoints,
-        ivi=ivi,
-        knn=args.knn,
-        n_boot=args.bootstrap,
-        seed=args.seed,
-        max_support=args.max_support,
-        device=device,
+    setup = OpenLoopSetup(
+        dataset, grid_map, queries, deltas, n_waypoints=args.waypoints, knn=args.knn, n_boot=args.bootstrap,
+        seed=args.seed, max_support=args.max_support, device=device,
+        routes=_route_queries(args.routes or grid_map.name, grid_map, args.seed),
+        alpha=float(dataset.meta.get("alpha", 0.9)),
     )
+    report, results = evaluate_open_loop(methods, setup, ivi=ivi)
     for name, infos in loaded.items():
         if name in report:
             report[name]["loaded"] = infos
@@ -362,10 +380,18 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
             "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
             "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
+            "path_risk": "polyline start → waypoints → goal resampled every ≤ 0.05 m, δ of the map at each "
+                         "point (max δ inside an obstacle); path_cvar = CVaR_α of those points, path_cost "
+                         "= line integral of δ; headline ρ on path_cvar (momo_rl.evaluation.paths)",
+            "routes": None if setup.routes is None else {
+                "families": [f.name for f in setup.routes.families], "queries": len(setup.routes),
+                "labels": "risky: crosses a risky gate; safe: a safe gate and no risky one; other: neither",
+            },
             "support": {
-                "states": min(len(dataset), args.max_support or len(dataset)),
+                "states": int(len(setup.support)),
                 "held_out_states": len(dataset),
                 "held_out_trajectories": dataset.num_trajectories,
+                "excluded": "every row of the query trajectories (queries never sit in the decoding support)",
                 "subset": f"seeded random subset (seed {args.seed})" if args.max_support else "all",
             },
             "sse_reference": [p for p, _ in ivi] or None,
@@ -378,15 +404,67 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "table": table(report),
         "closed_loop": None,
     }
-    with atomic_directory(args.out, overwrite=args.overwrite) as tmp:
-        write_outputs(tmp, metrics, results, queries, grid_map, deltas, args.plot_queries)
+    with atomic_directory(args.out, overwrite=args.overwrite, program=PROGRAM,
+                          legacy=("metrics.json",)) as tmp:
+        write_outputs(tmp, metrics, results, queries, grid_map, deltas, args.plot_queries, setup.routes)
         if args.closed_loop:
-            context = EvaluationContext(
-                args, dataset, grid_map, queries, deltas, methods, ivi, results, tmp, device
-            )
-            metrics["closed_loop"] = _closed_loop_module().evaluate(context)
+            metrics["closed_loop"] = _run_closed_loop(args, setup, results, tmp)
             atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
     return metrics
+
+
+def _run_closed_loop(args: argparse.Namespace, setup: Any, results: dict[str, list[Any]], out: Path
+                     ) -> dict[str, Any]:
+    from momo_rl.evaluation.closed_loop import ClosedLoopInputs, evaluate
+
+    cfg = closed_loop_config(args, setup.alpha)
+    try:
+        return evaluate(ClosedLoopInputs(setup, results, out, args.device), cfg)
+    except CheckpointError as e:
+        raise EvaluationError(f"--tracker: {e}") from None
+
+
+def print_closed_loop(report: dict[str, Any]) -> None:
+    """One line per (method, tracker, layer): realised-CVaR trend, success, steps trend and the controls."""
+    def fmt(v: Any) -> str:
+        return "nan" if v is None else f"{v:.3g}"
+
+    for method, per in report["table"].items():
+        for tracker, per_layer in per.items():
+            for layer, row in per_layer.items():
+                print(f"closed loop {method} / {tracker} / layer {layer}: "
+                      f"spearman(Δ, CVaR)={fmt(row['spearman_delta_cvar'])} "
+                      f"min_success={fmt(row['min_success'])} "
+                      f"spearman(Δ, steps)={fmt(row['spearman_delta_steps'])} | controls: fixed plan "
+                      f"ρ={fmt(row['control_fixed_plan_rho'])}, IvI ΔC={fmt(row['control_ivi_delta_c'])}")
+    diag = report.get("diagnostics", {}).get("delta_matched_repair_as_layer")
+    if diag:
+        print(f"diagnostic: Δ-matched repair as a layer, fixed-plan ρ={fmt(diag['control_fixed_plan_rho'])} "
+              "(it reads Δ labels: not a valid layer)")
+
+
+def _plot_behaviour(out: Path, metrics: dict[str, Any], results: dict[str, list[Any]], grid_map: Any,
+                    deltas: list[float], routes: Any) -> None:
+    """Path-CVaR vs Δ (seed-averaged curves) and, on maps with route queries, the routes by Δ."""
+    from momo_rl.evaluation import plots
+
+    if len(deltas) >= 2:
+        curves = {}
+        for name, m in metrics["methods"].items():
+            rows = list(m["seed_averaged"]["path_cvar"]["cost_by_delta"].values())
+            curves[name] = {"deltas": [r["delta"] for r in rows], "mean": [r["mean"] for r in rows],
+                            "lo": [r["mean_ci"][0] for r in rows], "hi": [r["mean_ci"][1] for r in rows]}
+        plots.plot_cost_curves(out / "path_cvar_vs_delta.png", curves, ylabel="path CVaR_0.9 of δ",
+                               title=f"{grid_map.name}: plan risk along the path vs Δ",
+                               band="95 % bootstrap CI over queries of the seed-averaged curve")
+    if routes is None:
+        return
+    for name, seeds in results.items():
+        r = seeds[0]
+        if r.route_plans is not None:
+            plots.plot_routes(out / f"routes_{name}.png", grid_map, routes, r.route_plans[..., :2],
+                              r.route_labels, deltas,
+                              title=f"{plots.method_label(name)} routes on {grid_map.name}")
 
 
 def write_outputs(
@@ -397,6 +475,7 @@ def write_outputs(
     grid_map: Any,
     deltas: list[float],
     plot_queries: int,
+    routes: Any = None,
 ) -> None:
     from momo_rl.evaluation import plots
 
@@ -412,7 +491,13 @@ def write_outputs(
             arrays[f"{name}/seed{i}/plans"] = r.plans
             arrays[f"{name}/seed{i}/costs"] = r.costs
             arrays[f"{name}/seed{i}/sse"] = r.sse
+            for key, value in r.path.items():
+                arrays[f"{name}/seed{i}/{key}"] = value
+            if r.route_plans is not None:
+                arrays[f"{name}/seed{i}/route_plans"] = r.route_plans
+                arrays[f"{name}/seed{i}/route_labels"] = r.route_labels
     np.savez_compressed(out / "plans.npz", **arrays)
+    _plot_behaviour(out, metrics, results, grid_map, deltas, routes)
 
     k = min(plot_queries, len(queries))
     starts, goals = queries.start.cpu().numpy(), queries.goal.cpu().numpy()
@@ -489,15 +574,18 @@ def _jsonable(obj: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser(with_closed_loop="--closed-loop" in argv).parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
-        metrics = run(args)
-    except (EvaluationError, ExistsError) as e:
+        with hold_lock(args.out):  # a second evaluate into the same --out is refused at once
+            metrics = run(args)
+    except (EvaluationError, ExistsError, LockError) as e:
         print(f"evaluate: error: {e}", file=sys.stderr)
         return 2
     for name, row in metrics["table"].items():
         shown = ", ".join(f"{k}={'nan' if v is None else f'{v:.3g}'}" for k, v in row.items())
         print(f"{name}: {shown}")
+    if metrics.get("closed_loop"):
+        print_closed_loop(metrics["closed_loop"])
     print(f"wrote {Path(args.out) / 'metrics.json'}")
     return 0
 

@@ -1,4 +1,5 @@
-"""PNG figures of the open-loop evaluation: plans on the map, cost vs Δ, waypoint error relative to IvI."""
+"""PNG figures of the evaluation: plans on the map, cost and path risk vs Δ, waypoint error relative to IvI,
+routes by Δ, executed rollouts and realised CVaR vs Δ."""
 
 from __future__ import annotations
 
@@ -22,10 +23,12 @@ METHOD_COLORS = {
     "ivi_sa": "#1f77b4",
     "pca_sa": "#2ca02c",
     "vip_sa": "#9467bd",
+    "retrieval": "#8c564b",
 }
 START_COLOR = "#2ecc40"
 GOAL_COLOR = "#17becf"
-METHOD_LABELS = {"momo": "MoMo", "ivi": "IvI", "ivi_sa": "IvI-SA", "pca_sa": "PCA-SA", "vip_sa": "VIP-SA"}
+METHOD_LABELS = {"momo": "MoMo", "ivi": "IvI", "ivi_sa": "IvI-SA", "pca_sa": "PCA-SA", "vip_sa": "VIP-SA",
+                 "retrieval": "retrieval"}
 
 
 def method_label(name: str) -> str:
@@ -131,7 +134,7 @@ def plot_plans(
     fig.legend(
         handles=handles, loc="lower center", ncol=5, fontsize=8, frameon=False, bbox_to_anchor=(0.45, -0.04)
     )
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_cost_curves(
@@ -139,6 +142,7 @@ def plot_cost_curves(
     curves: Mapping[str, Mapping[str, Any]],
     title: str = "",
     band: str = "95 % CI of the mean",
+    ylabel: str = "total waypoint cost Σ δ",
 ) -> Path:
     """Mean total plan cost vs Δ, one line per method, a band (``band`` says what), dashed linear trend.
 
@@ -154,13 +158,13 @@ def plot_cost_curves(
             slope, intercept = np.polyfit(d, m, 1)
             ax.plot(d, slope * d + intercept, "--", color=color, lw=1.0, alpha=0.8)
     ax.set_xlabel("preference Δ")
-    ax.set_ylabel("total waypoint cost Σ δ")
+    ax.set_ylabel(ylabel)
     ax.set_xlim(0, 1)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="best", framealpha=0.85)
     fig.text(0.01, -0.01, f"band: {band}; dashed: linear trend", fontsize=7, color="#444444", va="top")
     ax.set_title(title, fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def plot_sse_ratio(
@@ -208,10 +212,109 @@ def plot_sse_ratio(
     ax.set_xlabel("waypoint SSE / IvI's")
     ax.set_title(title, fontsize=10)
     ax.grid(axis="x", alpha=0.3)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
-def _save(fig: Any, path: str | Path) -> Path:
+def plot_routes(
+    path: str | Path,
+    grid_map: Any,
+    routes: Any,
+    plans_xy: np.ndarray,
+    labels: np.ndarray,
+    deltas: Sequence[float],
+    title: str = "",
+    shown: Sequence[float] = (0.0, 0.5, 1.0),
+) -> Path:
+    """Route queries' paths (start → waypoints → goal) at a few Δ, one panel each, gates drawn (risky red,
+    safe green), each panel titled with its share of safe / risky routes. plans_xy [R, K, n, 2]."""
+    d = np.asarray(deltas)
+    cols = sorted({int(np.argmin(np.abs(d - v))) for v in shown})
+    fig, axes = plt.subplots(1, len(cols), figsize=(3.8 * len(cols), 3.9), squeeze=False)
+    colors = {"risky": "#d62728", "safe": "#2ca02c", "other": "#7f7f7f"}
+    for ax, j in zip(axes.flat, cols):
+        draw_map(ax, grid_map)
+        for fam in routes.families:
+            for gates, color in ((fam.risky, "#d62728"), (fam.safe, "#2ca02c")):
+                for g in gates:
+                    ax.plot(g[:, 0], g[:, 1], "-", color=color, lw=3.0, alpha=0.8, zorder=2)
+        for r in range(plans_xy.shape[0]):
+            line = np.concatenate([routes.start[r][None], plans_xy[r, j], routes.goal[r][None]])
+            ax.plot(line[:, 0], line[:, 1], "-", color=colors[str(labels[r, j])], lw=0.9, alpha=0.7, zorder=3)
+        ax.plot(routes.start[:, 0], routes.start[:, 1], "o", color=START_COLOR, ms=3, zorder=4)
+        ax.plot(routes.goal[:, 0], routes.goal[:, 1], "*", color=GOAL_COLOR, ms=5, zorder=4)
+        share = {k: float((labels[:, j] == k).mean()) for k in colors}
+        ax.set_title(f"Δ = {d[j]:.2g}: safe {share['safe']:.0%}, risky {share['risky']:.0%}, "
+                     f"other {share['other']:.0%}", fontsize=8)
+    fig.suptitle(title or "route queries by Δ (green: safe route, red: short risky, grey: neither)",
+                 fontsize=10)
+    return save_figure(fig, path)
+
+
+def plot_executed(path: Any, grid_map: Any, rollouts: Any, waypoints: Any, goals: Any,
+                  n_queries: int, deltas: Sequence[float], queries: int = 4, max_deltas: int = 6,
+                  title: str = "") -> Any:
+    """Planned waypoints (dots) and executed trajectories (lines) of a few queries, coloured by Δ.
+
+    Rollouts, ``waypoints`` [Q·K, n, ≥2] and ``goals`` [Q·K, ≥2] are query-major (see
+    :func:`summarize_closed_loop`); a failed rollout ends in a cross.
+    """
+    k = len(deltas)
+    shown = min(queries, n_queries)
+    pick = np.unique(np.round(np.linspace(0, k - 1, min(max_deltas, k))).astype(int))
+    norm = Normalize(0.0, 1.0)
+    fig, axes = plt.subplots(1, shown, figsize=(3.6 * shown + 0.8, 3.8), squeeze=False)
+    pos, steps, wps = rollouts.positions.cpu().numpy(), rollouts.steps.cpu().numpy(), waypoints.cpu().numpy()
+    success, gxy = rollouts.success.cpu().numpy(), goals.cpu().numpy()
+    for i, ax in enumerate(axes.flat):
+        draw_map(ax, grid_map)
+        for j in pick:
+            b = i * k + j
+            color = DELTA_CMAP(norm(deltas[j]))
+            ax.plot(pos[b, : steps[b] + 1, 0], pos[b, : steps[b] + 1, 1], "-", color=color, lw=1.4, zorder=3)
+            ax.plot(wps[b, :, 0], wps[b, :, 1], "o", color=color, ms=3.0, mec="white", mew=0.4, zorder=4)
+            if not success[b]:
+                ax.plot(*pos[b, steps[b], :2], marker="x", color=color, ms=7, mew=2, zorder=5, ls="none")
+        b0 = i * k
+        ax.plot(*pos[b0, 0], marker="o", color=START_COLOR, ms=9, mec="black", zorder=5, ls="none")
+        ax.plot(*gxy[b0, :2], marker="*", color=GOAL_COLOR, ms=14, mec="black", zorder=5, ls="none")
+        ax.set_title(f"query {i}", fontsize=9)
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=DELTA_CMAP)
+    fig.colorbar(sm, ax=axes.ravel().tolist(), shrink=0.85, pad=0.02).set_label("preference Δ")
+    fig.suptitle(title or "executed (lines) vs planned waypoints (dots)", fontsize=11)
+    return save_figure(fig, path)
+
+
+def plot_realized_curves(path: Any, summaries: dict[str, dict[str, Any]], title: str = "") -> Any:
+    """Realised CVaR and steps to goal vs Δ, one line per (method, tracker), 95 % CI bands of the mean."""
+    fig, axes = plt.subplots(1, 3, figsize=(14.0, 3.8), layout="constrained")
+    lowest = 1.0
+    for i, (name, s) in enumerate(summaries.items()):
+        d = np.asarray(s["deltas"])
+        for ax, metric in zip(axes[:2], ("realized_cvar", "steps_to_goal_reached")):
+            if metric not in s:
+                continue
+            rows = list(s[metric]["by_delta"].values())
+            mean = np.array([r["mean"] for r in rows])
+            lo, hi = np.array([r["mean_ci"] for r in rows]).T
+            ax.plot(d, mean, "-o", ms=3, color=f"C{i}", label=name)
+            ax.fill_between(d, lo, hi, color=f"C{i}", alpha=0.18, lw=0)
+        rate = np.array([v["rate"] for v in s["success_by_delta"].values()])
+        axes[2].plot(d, rate, "-o", ms=3, color=f"C{i}", label=name)
+        lowest = min(lowest, float(rate.min()))
+    # a fixed top and a bottom at least 0.2 below it: a 1 % dip should look like one
+    axes[2].set_ylim(min(0.8, lowest - 0.05), 1.01)
+    for ax, label in zip(axes, ("realised CVaR_α", "steps to goal (queries reached at every Δ)",
+                                "success rate")):
+        ax.set_xlabel("preference Δ")
+        ax.set_ylabel(label)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7)
+    fig.suptitle(title, fontsize=11)
+    return save_figure(fig, path)
+
+
+def save_figure(fig: Any, path: str | Path) -> Path:
+    """Write a figure as PNG (parents made) and close it."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=130, bbox_inches="tight")
