@@ -257,7 +257,7 @@ class GridIndexConfig:
     candidates: int = 32
     refine_tolerance: float = 1.0
     sample_rows: int = 2048
-    align_rows: int = 256
+    align_rows: int = 128
     backend: GridBackend = "auto"
     cache_size: int = 16  # queried Δ whose alignment to their grid value is kept
 
