@@ -244,11 +244,15 @@ def test_bad_input_is_a_clear_error(workspace, capsys, extra, message) -> None:
 def test_existing_output_and_missing_dataset_are_refused(workspace, capsys) -> None:
     out = workspace["root"] / "exists"
     out.mkdir()
+    (out / "notes.txt").write_text("mine")  # not evaluate's: never replaced, even with --overwrite
     base = "--checkpoint {momo} --queries 2 --bootstrap 10"
     assert cli(workspace, f"{base} --dataset {{data}}", "--out", str(out)) == 2
-    assert "already exists" in capsys.readouterr().err
+    assert "exists" in capsys.readouterr().err
+    assert cli(workspace, f"{base} --dataset {{data}} --overwrite", "--out", str(out)) == 2
+    assert (out / "notes.txt").read_text() == "mine"
     assert cli(workspace, f"{base} --dataset {{root}}/nope", "--out", str(out / "x")) == 2
     assert "--dataset" in capsys.readouterr().err
+    (out / "notes.txt").unlink()
     rc = cli(
         workspace, f"{base} --dataset {{data}} --overwrite --delta 0.5 --plot-queries 1", "--out", str(out)
     )
