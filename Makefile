@@ -26,7 +26,7 @@ test: $(STAMP)
 	$(BIN)/ruff check .
 	$(BIN)/python -m pytest -n 2 --durations=15
 
-# The benchmarks of issues 2-4 (run them on a quiet machine: they write results/benchmarks/*.json).
+# The benchmarks (run them on a quiet machine: they write results/benchmarks/*.json).
 bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_data.py
 	$(BIN)/python benchmarks/bench_train_step.py --threads 2

@@ -4,7 +4,7 @@
     python benchmarks/bench_planning.py --threads 2 --out /tmp/planning.json
     python benchmarks/bench_planning.py --device cuda
 
-Setup (issue 4): a randomly initialised MoMo representation with the paper's architecture
+Setup: a randomly initialised MoMo representation with the paper's architecture
 (``momo_rl.models``: residual MLP width 64 × 5 blocks with FiLM, d_z = 4), 50,000 held-out states
 (positions uniform over the free cells of four_obstacles, Gaussian velocities, Δ per 250-step trajectory),
 n = 12 waypoints.

@@ -2,7 +2,7 @@
 
     python benchmarks/probe_fused_swish.py --threads 2   # -> results/benchmarks/fused_swish_probe.json
 
-The planner's cold query (issue 4) is dominated by ψ_Δ of the 50k held-out states, and that encode by
+The planner's cold query is dominated by ψ_Δ of the 50k held-out states, and that encode by
 eleven swishes and five FiLM passes over [50k, 64] activations (``bench_planning.py``). This probe
 JIT-compiles (``torch.utils.cpp_extension``, needs g++, ninja and AVX-512) one AVX-512 pass that does, per
 block, h ← swish(λ⊙h + β) and a ← swish(h) in one read of h, with a faster exp (ATen's ``exp_u20``) and a

@@ -8,7 +8,7 @@ risk at the cell centre (obstacle proximity (1 − d_o/θ)·1(d_o < θ), or the 
     R(s, a, g; w) = −[1 + max(0, d_b(s′, g) − d_b(s, g)) + w · δ(s)].
 
 Q-iteration (γ = 0.99) runs for all goals at once on a [F, G] value table and stops when the largest
-change is below ``tol`` (D4RL's fixed 50 sweeps only propagate ≈ 50 cells; NOTES §2). The greedy rollout
+change is below ``tol`` (D4RL's fixed 50 sweeps only propagate ≈ 50 cells). The greedy rollout
 of the converged values gives the cell waypoints; ties are broken at random so that equally good routes
 all appear in the data. Memory is O(8·F²) for F free cells (≈ 5 MB at F = 400; 3 GB at F = 10,000).
 """

@@ -1,10 +1,10 @@
 """Stochastic PD waypoint follower for the Point agent, batched over K agents (numpy).
 
-D4RL's maze controller (NOTES §2): a = clip(kp·(w − pos) − kd·vel + ε, −1, 1), ε ~ N(0, noise²), with
-kp = 10, kd = 1, noise 0.5; the agent moves to the next waypoint once it is within ``switch_radius``
-(in cell units) of the current one; intermediate waypoints are jittered inside their cell so that many
-distinct trajectories follow one cell path. The same class, with ``noise=0``, is the reference tracker
-for planned waypoints.
+D4RL's maze controller, whose defaults the paper does not state: a = clip(kp·(w − pos) − kd·vel + ε,
+−1, 1), ε ~ N(0, noise²), with kp = 10, kd = 1, noise 0.5; the agent moves to the next waypoint once it
+is within ``switch_radius`` (in cell units) of the current one; intermediate waypoints are jittered
+inside their cell so that many distinct trajectories follow one cell path. The same class, with
+``noise=0``, is the reference tracker for planned waypoints.
 """
 
 from __future__ import annotations

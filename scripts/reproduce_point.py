@@ -22,7 +22,7 @@ records the same command, checkpoint files and git commit. Finally it writes, un
 - ``summary.json``: exactly ``{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}``;
 - ``provenance.json``: the commands, seeds, machine, steps and wall times (kept apart so the summary's
   schema stays exact);
-- ``summary.md``: the table beside the paper's values (NOTES §4; the paper's Point Habitat = apartment);
+- ``summary.md``: the table beside the paper's values (the paper's Point Habitat = apartment);
 - ``<map>/metrics.json`` and ``<map>/*.png``: copies of evaluate's outputs;
 - with ``--closed-loop``: ``closed_loop.json`` (``{env: {tracker: {spearman_delta_cvar, min_success,
   spearman_delta_steps}}}`` for MoMo's plans, trackers ``sac`` and ``pd``), ``closed_loop.md`` and

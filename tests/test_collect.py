@@ -168,7 +168,7 @@ def test_collect_starts_in_safe_cells_and_rejects_bad_config() -> None:
     [("four_obstacles", [0, 1, 4]), ("contour", [0, 2, 5, 12]), ("apartment", [0, 2, 10])],
 )
 def test_routes_differ_between_risk_levels_on_the_maps(name: str, weights: list[float]) -> None:
-    """NOTES §8: on a symmetric layout all levels took the same routes. Here a higher w_Δ must give
+    """On a symmetric layout all levels took the same routes. Here a higher w_Δ must give
     cell paths of lower summed risk for most start-goal pairs, and never higher."""
     m = load_map(name)
     planner = GridPlanner(m, weights)

@@ -1,4 +1,4 @@
-"""Faults a new user meets, held as regressions (issue 16; the case table is docs/reliability.md).
+"""Faults a new user meets, held as regressions (the case table is docs/reliability.md).
 
 Every user error is one line ``error: <what> (<how to fix>)`` on stderr with exit code 2; kill -9 during
 training (representation, tracker) or dataset generation loses nothing and resumes exactly; two writers

@@ -8,7 +8,7 @@ Three kinds, all monotone non-decreasing, clipping values outside the fitted ran
 - ``"minmax"``: the paper's choice, (x − min) / (max − min) over the training CVaRs.
 - ``"clipped"``: min-max between two percentiles of the training CVaRs (default 1 and 99).
 
-Why quantile is the default: a throwaway prototype (reference NOTES §8) found that min-max is set by a few
+Why quantile is the default: an early prototype of the method found that min-max is set by a few
 extreme trajectories, so only ~1 % of labels fell above 0.9; plans queried at Δ near 1 were then
 off-distribution and the cost curve dropped at Δ = 1. Rank scaling keeps the order and covers [0, 1].
 

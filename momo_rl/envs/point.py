@@ -4,7 +4,7 @@ Why a hand-written MJCF and not Gymnasium-Robotics PointMaze: the model here is 
 D4RL's / Gymnasium-Robotics' ``point.xml`` (a sphere of radius 0.1 and density 1000 on two slide joints
 with damping 1, two motors with gear 100 and ctrlrange [−1, 1], RK4 at dt = 0.01, one physics step per
 env step), so trajectories have D4RL-like dynamics; but it is generated straight from a map file (walls
-as merged box geoms, no floor, no generated temp files) and measured ≈ 7× faster (NOTES §2). The same
+as merged box geoms, no floor, no generated temp files) and measured ≈ 7× faster (docs/DESIGN.md). The same
 builder puts K agents in one model, colliding with walls but not with each other (agents: contype 1,
 conaffinity 0; walls: contype 0, conaffinity 1), so data collection steps K agents per ``mj_step``.
 PointMaze's velocity clip (±5 m/s) is not applied: the PD controller never gets near it.

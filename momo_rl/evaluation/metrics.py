@@ -8,9 +8,9 @@ Given the total plan cost C[q, j] of query q planned at preference Δ_j (the sum
   A flat curve has no ranking: ρ is NaN and is reported as NaN (``null`` in JSON), never hidden;
 * R_norm = Σ_j |C̄_{j+1} − 2 C̄_j + C̄_{j−1}| / |ΔC|, absolute second differences of the mean curve
   (a signed sum telescopes to the end slopes). It grows with the grid size, so the grid is reported;
-* waypoint SSE by IvI's protocol (NOTES §1): plan from τ[0] to τ[−1] of a held-out trajectory at its
-  own Δ, compare waypoint k with τ[⌊k·len(τ)/(n+1)⌋], squared error summed over state dimensions,
-  averaged over the n waypoints; its ratio to IvI's on the same trajectories.
+* waypoint SSE by the protocol of IvI's reference code: plan from τ[0] to τ[−1] of a held-out
+  trajectory at its own Δ, compare waypoint k with τ[⌊k·len(τ)/(n+1)⌋], squared error summed over
+  state dimensions, averaged over the n waypoints; its ratio to IvI's on the same trajectories.
 
 Confidence intervals are percentile bootstraps over queries (seeded); with several training seeds of a
 method, :func:`aggregate_seeds` gives the mean over seeds and a bootstrap over seeds.

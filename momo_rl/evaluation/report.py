@@ -26,7 +26,7 @@ ENV_TITLES = {
     "apartment": "Point Apartment (paper: Point Habitat)",
 }
 
-# Paper, Table "risk_profile_metrics" (NOTES §4). The paper's "Point Habitat" is our apartment map. It
+# Paper, Table "risk_profile_metrics". The paper's "Point Habitat" is our apartment map. It
 # gives no IvI row (IvI is preference-agnostic, ΔC = 0) and no SSE ratios as numbers (only a figure).
 PAPER_POINT: dict[str, dict[str, dict[str, float]]] = {
     "four_obstacles": {

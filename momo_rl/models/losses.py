@@ -127,7 +127,8 @@ class NormConstraint(nn.Module):
 
 def vip_loss(model: Representation, first: Tensor, obs: Tensor, next_obs: Tensor, goal: Tensor, delta: Tensor,
              gamma: float = 0.98, eps: float = 1e-6) -> tuple[Tensor, dict[str, Tensor]]:
-    """VIP (Ma et al. 2023) with V(o, g) = −‖φ(o) − φ(g)‖₂ (the real L2 norm, NOTES §5) and r = −1:
+    """VIP (Ma et al. 2023) with V(o, g) = −‖φ(o) − φ(g)‖₂ (the real L2 norm; IvI's public VIP
+    baseline squares the sum of differences instead) and r = −1:
     (1−γ)·mean(−V(o_0, g)) + log(ε + mean exp(−(r + γ V(o', g) − V(o, g)))), all inputs [B, d_obs]."""
     z0, z, z1, zg = (model.encode(x, delta) for x in (first, obs, next_obs, goal))
 

@@ -1,8 +1,8 @@
 """Plan repair for execution: replace each leg that cuts through an obstacle by a demonstrated passage.
 
 A decoded plan is a list of held-out states, and nearest-neighbour decoding does not know about walls: two
-consecutive waypoints can sit on either side of an obstacle (NOTES §8 saw plans jump ≈ 3 m across a
-block). A tracker that steers straight at the next waypoint then presses against the wall until the
+consecutive waypoints can sit on either side of an obstacle (plans were seen to jump ≈ 3 m across
+a block). A tracker that steers straight at the next waypoint then presses against the wall until the
 rollout's step budget runs out. :func:`refine_plans` checks every leg (start → w_1 → … → w_n → goal)
 against the map, and replaces a leg a → b whose straight segment comes closer than ``clearance`` to an
 obstacle by the shortest *demonstrated* passage: a stretch τ[i..j] of one held-out trajectory that starts
