@@ -80,16 +80,23 @@ class PathMetrics:
     leg_collision: np.ndarray
 
     def as_dict(self) -> dict[str, np.ndarray]:
-        return {"path_cost": self.cost, "path_cvar": self.cvar, "path_length": self.length,
-                "path_clearance": self.clearance, "leg_collision": self.leg_collision}
+        return {
+            "path_cost": self.cost,
+            "path_cvar": self.cvar,
+            "path_length": self.length,
+            "path_clearance": self.clearance,
+            "leg_collision": self.leg_collision,
+        }
 
 
 def polylines(start: Any, waypoints: Any, goal: Any) -> np.ndarray:
     """[..., d], [..., n, d], [..., d] -> vertices [..., n + 2, d] (start, waypoints, goal)."""
     s, w, g = (np.asarray(a, dtype=np.float64) for a in (start, waypoints, goal))
     if w.ndim < 2 or s.shape != g.shape or s.shape != w.shape[:-2] + w.shape[-1:]:
-        raise ValueError(f"start [..., d], waypoints [..., n, d], goal [..., d] do not fit: "
-                         f"{s.shape}, {w.shape}, {g.shape}")
+        raise ValueError(
+            f"start [..., d], waypoints [..., n, d], goal [..., d] do not fit: "
+            f"{s.shape}, {w.shape}, {g.shape}"
+        )
     return np.concatenate([s[..., None, :], w, g[..., None, :]], axis=-2)
 
 
@@ -99,8 +106,9 @@ def _chunked(fn: Any, points: np.ndarray) -> np.ndarray:
     return np.concatenate(out).reshape(points.shape[:-1]) if out else np.zeros(points.shape[:-1])
 
 
-def resample(vertices: np.ndarray, spacing: float = DEFAULT_SPACING
-             ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def resample(
+    vertices: np.ndarray, spacing: float = DEFAULT_SPACING
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Uniform arclength resampling of polylines [P, V, d].
 
     Returns points [P, M, d] (midpoints of m_p equal pieces of each path, padded by repeating the last),
@@ -116,8 +124,9 @@ def resample(vertices: np.ndarray, spacing: float = DEFAULT_SPACING
     m = int(counts.max())
     j = np.minimum(np.arange(m)[None, :], counts[:, None] - 1)
     s = (j + 0.5) * (length / counts)[:, None]  # [P, M] arclength of each midpoint
-    leg = np.clip(np.stack([np.searchsorted(c[1:], row, side="right") for c, row in zip(cum, s)]),
-                  0, v.shape[1] - 2)
+    leg = np.clip(
+        np.stack([np.searchsorted(c[1:], row, side="right") for c, row in zip(cum, s)]), 0, v.shape[1] - 2
+    )
     rows = np.arange(len(v))[:, None]
     t = np.where(legs[rows, leg] > 0, (s - cum[rows, leg]) / np.maximum(legs[rows, leg], 1e-12), 0.0)
     points = v[rows, leg] + np.clip(t, 0.0, 1.0)[..., None] * (v[rows, leg + 1] - v[rows, leg])

@@ -88,16 +88,22 @@ def load_routes(name_or_path: str | Path) -> list[RouteFamily]:
         risky = _gates(f.get("risky"), where)
         if len(risky) == 0:
             raise ValueError(f"{where}: needs at least one risky gate")
-        families.append(RouteFamily(
-            name=str(f.get("name", f"family{i}")), start_box=_box(f["start"], where),
-            goal_box=_box(f["goal"], where), queries=int(f.get("queries", 20)), risky=risky,
-            safe=_gates(f.get("safe"), where),
-        ))
+        families.append(
+            RouteFamily(
+                name=str(f.get("name", f"family{i}")),
+                start_box=_box(f["start"], where),
+                goal_box=_box(f["goal"], where),
+                queries=int(f.get("queries", 20)),
+                risky=risky,
+                safe=_gates(f.get("safe"), where),
+            )
+        )
     return families
 
 
-def _draw(box: tuple[float, float, float, float], count: int, clearance: Any, rng: np.random.Generator,
-          where: str) -> np.ndarray:
+def _draw(
+    box: tuple[float, float, float, float], count: int, clearance: Any, rng: np.random.Generator, where: str
+) -> np.ndarray:
     """``count`` positions uniform in ``box`` whose obstacle clearance is at least START_MARGIN."""
     lo, hi = np.array(box[:2]), np.array(box[2:])
     out: list[np.ndarray] = []

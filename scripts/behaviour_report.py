@@ -1,0 +1,264 @@
+"""The behaviour table: path risk, route choice and the closed loop with its controls, per map and method.
+
+    python scripts/behaviour_report.py --maps four_obstacles,contour,apartment,two_routes,bypass
+    python scripts/behaviour_report.py --collect-only          # rebuild the JSON from finished evaluations
+
+For each map it runs ``evaluate --closed-loop`` on every trained checkpoint it finds (the shipped
+``checkpoints/point/<map>/momo.pt`` as MoMo's seed 0, ``<runs>/<map>/<method>-s<seed>`` for the rest, a
+run counted only once its ``DONE`` marker exists), with the PD tracker and the shipped SAC tracker where
+there is one, both execution layers (``none``: as decoded; ``grid_detour``) and their controls, into
+``<runs>/<map>/behaviour_eval``. Then it writes ``<out>/behaviour.json``::
+
+    {map: {method: {"path_cvar_rho", "path_delta_c", "waypoint_rho", "leg_collision_frac",
+                    "route_change_frac", "safe_route_frac": {"0": .., "1": ..}, "seeds": [..],
+                    "closed_loop": {tracker: {layer: {"spearman_delta_cvar", "min_success",
+                    "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}}
+
+(``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own),
+``<out>/behaviour.md`` and, per map, the figures under ``<out>/<map>/behaviour/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+REPO = Path(__file__).resolve().parents[1]
+METHODS = ("momo", "ivi_sa", "pca_sa", "vip_sa")
+FIGURES = (
+    "path_cvar_vs_delta.png",
+    "cost_vs_delta.png",
+    "closed_loop_curves.png",
+    "routes_momo.png",
+    "routes_ivi_sa.png",
+    "routes_retrieval.png",
+    "routes_ivi.png",
+)
+
+
+def checkpoints(map_name: str, runs: Path) -> dict[str, list[Path]]:
+    """{method: [checkpoint or run dir per seed]} of the finished runs of a map (and its shipped MoMo)."""
+    found: dict[str, list[Path]] = {m: [] for m in (*METHODS, "ivi")}
+    shipped = REPO / "checkpoints" / "point" / map_name / "momo.pt"
+    if shipped.exists():
+        found["momo"].append(shipped)
+    for method in found:
+        for seed in range(10):
+            run = runs / map_name / f"{method}-s{seed}"
+            if (run / "DONE").exists() and not (method == "momo" and seed == 0 and shipped.exists()):
+                found[method].append(run)
+    return {m: paths for m, paths in found.items() if paths}
+
+
+def evaluate_argv(
+    map_name: str, found: dict[str, list[Path]], out: Path, args: argparse.Namespace
+) -> list[str]:
+    argv = [
+        sys.executable,
+        "-m",
+        "momo_rl.evaluation.cli",
+        "--dataset",
+        str(REPO / "data" / map_name),
+        "--delta",
+        args.delta,
+        "--queries",
+        str(args.queries),
+        "--seed",
+        "0",
+        "--bootstrap",
+        str(args.bootstrap),
+        "--threads",
+        "1",
+        "--closed-loop",
+        "--out",
+        str(out),
+        "--overwrite",
+    ]
+    named = [f"{m}={p}" for m, paths in found.items() if m != "ivi" for p in paths]
+    if named:
+        argv += ["--checkpoints", *named]
+    for p in found.get("ivi", []):
+        argv += ["--ivi", str(p)]
+    tracker = REPO / "checkpoints" / "point" / map_name / "tracker.pt"
+    if tracker.exists():
+        argv += ["--tracker", f"sac={tracker}"]
+    return argv
+
+
+def run_map(map_name: str, args: argparse.Namespace) -> None:
+    found = checkpoints(map_name, args.runs)
+    if "momo" not in found:
+        print(f"[behaviour] {map_name}: no MoMo checkpoint yet, skipped", flush=True)
+        return
+    out = args.runs / map_name / "behaviour_eval"
+    argv = evaluate_argv(map_name, found, out, args)
+    print("[behaviour] " + " ".join(argv[1:]), flush=True)
+    tic = time.perf_counter()
+    subprocess.run(argv, check=True, cwd=REPO)
+    stamp = {"argv": argv[1:], "wall_s": round(time.perf_counter() - tic, 1)}
+    (args.runs / map_name / "behaviour_eval.json").write_text(json.dumps(stamp, indent=2))
+
+
+def _closed(closed: dict[str, Any] | None, method: str) -> dict[str, Any]:
+    keys = (
+        "spearman_delta_cvar",
+        "min_success",
+        "spearman_delta_steps",
+        "control_fixed_plan_rho",
+        "control_ivi_delta_c",
+    )
+    per = ((closed or {}).get("methods") or {}).get(method) or {}
+    out = {}
+    for tracker, per_layer in per.items():
+        out[tracker] = {}
+        for layer, row in per_layer.items():
+            out[tracker][layer] = {k: row.get(k) for k in keys}
+            if row.get("routes"):
+                out[tracker][layer]["executed_safe_route_frac"] = row["routes"]["safe_route_frac"]
+    return out
+
+
+def method_entry(m: dict[str, Any], closed: dict[str, Any] | None, name: str) -> dict[str, Any]:
+    """One method's row of behaviour.json from its metrics.json entry."""
+    averaged = m["seed_averaged"]
+    routes = [s.get("routes") for s in m["seeds"]]
+    safe = routes[0]["safe_route_frac"] if routes[0] else None
+    return {
+        "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
+        "path_delta_c": averaged["path_cvar"]["delta_c"],
+        "path_r_norm": averaged["path_cvar"]["r_norm"],
+        "waypoint_rho": averaged["waypoint_cost"]["spearman_rho"],
+        "waypoint_delta_c": averaged["waypoint_cost"]["delta_c"],
+        "sse_ratio": m["summary"].get("sse_ratio"),
+        "leg_collision_frac": m["summary"].get("leg_collision_frac"),
+        "route_change_frac": m["summary"].get("route_change_frac"),
+        "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
+        "safe_route_frac_by_delta": safe,
+        "seeds": [
+            {
+                "checkpoint": s.get("checkpoint"),
+                "path_cvar_rho": s.get("path_cvar_rho"),
+                "path_delta_c": s.get("path_delta_c"),
+                "waypoint_rho": s.get("spearman_rho"),
+                "route_change_frac": s.get("route_change_frac"),
+                "safe_route_frac": None
+                if not s.get("routes")
+                else {k: v for k, v in s["routes"]["safe_route_frac"].items() if k in ("0", "1")},
+            }
+            for s in m["seeds"]
+        ],
+        "closed_loop": _closed(closed, name),
+    }
+
+
+def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
+    table: dict[str, Any] = {}
+    provenance: dict[str, Any] = {}
+    for map_name in maps:
+        metrics_path = args.runs / map_name / "behaviour_eval" / "metrics.json"
+        if not metrics_path.exists():
+            continue
+        metrics = json.loads(metrics_path.read_text())
+        closed = metrics.get("closed_loop")
+        table[map_name] = {name: method_entry(m, closed, name) for name, m in metrics["methods"].items()}
+        stamp = args.runs / map_name / "behaviour_eval.json"
+        provenance[map_name] = {
+            "run": json.loads(stamp.read_text()) if stamp.exists() else None,
+            "closed_loop_diagnostics": (closed or {}).get("diagnostics"),
+            "protocol": {
+                k: metrics["protocol"].get(k)
+                for k in (
+                    "dataset_hash",
+                    "queries",
+                    "deltas",
+                    "support",
+                    "routes",
+                    "path_risk",
+                    "machine",
+                    "torch",
+                )
+            },
+        }
+        figures = args.out / map_name / "behaviour"
+        figures.mkdir(parents=True, exist_ok=True)
+        for name in FIGURES:
+            src = metrics_path.parent / name
+            if src.exists():
+                shutil.copy2(src, figures / name)
+        shutil.copy2(metrics_path, figures / "metrics.json")
+    return {"table": table, "provenance": provenance}
+
+
+def markdown(table: dict[str, Any]) -> str:
+    def f(v: Any) -> str:
+        return "—" if v is None else f"{v:.2f}"
+
+    lines = [
+        "| map | method | path-CVaR ρ | path ΔC | waypoint ρ | legs through obstacles | route change | "
+        "safe route Δ=0 / Δ=1 | seeds |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for map_name, methods in table.items():
+        for name, e in methods.items():
+            safe = e["safe_route_frac"] or {}
+            lines.append(
+                f"| {map_name} | {name} | {f(e['path_cvar_rho'])} | {f(e['path_delta_c'])} | "
+                f"{f(e['waypoint_rho'])} | {f(e['leg_collision_frac'])} | {f(e['route_change_frac'])} | "
+                f"{f(safe.get('0'))} / {f(safe.get('1'))} | {len(e['seeds'])} |"
+            )
+    lines += [
+        "",
+        "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
+        "fixed-plan ρ | IvI ΔC |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for map_name, methods in table.items():
+        for name, e in methods.items():
+            for tracker, per_layer in (e.get("closed_loop") or {}).items():
+                for layer, r in per_layer.items():
+                    lines.append(
+                        f"| {map_name} | {name} | {tracker} | {layer} | {f(r['spearman_delta_cvar'])} | "
+                        f"{f(r['min_success'])} | {f(r['spearman_delta_steps'])} | "
+                        f"{f(r['control_fixed_plan_rho'])} | {f(r['control_ivi_delta_c'])} |"
+                    )
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--maps", default="four_obstacles,contour,apartment,two_routes,bypass")
+    p.add_argument("--runs", type=Path, default=REPO / "runs")
+    p.add_argument("--out", type=Path, default=REPO / "results" / "point")
+    p.add_argument("--delta", default="0..1")
+    p.add_argument("--queries", type=int, default=100)
+    p.add_argument("--bootstrap", type=int, default=1000)
+    p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
+    args = p.parse_args(argv)
+    maps = [m.strip() for m in args.maps.split(",") if m.strip()]
+    if not args.collect_only:
+        for map_name in maps:
+            run_map(map_name, args)
+    all_maps = [
+        d.name for d in sorted(args.runs.iterdir()) if (d / "behaviour_eval" / "metrics.json").exists()
+    ]
+    report = collect(all_maps, args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    command = "python scripts/behaviour_report.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    (args.out / "behaviour.json").write_text(json.dumps(report["table"], indent=1))
+    (args.out / "behaviour_provenance.json").write_text(
+        json.dumps({"command": command, "by_map": report["provenance"]}, indent=1)
+    )
+    (args.out / "behaviour.md").write_text(markdown(report["table"]))
+    print((args.out / "behaviour.md").read_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
