@@ -205,18 +205,21 @@ def write_report(
 
 
 CLOSED_LOOP_COLUMNS = ("spearman_delta_cvar", "min_success", "spearman_delta_steps",
-                       "spearman_delta_steps_censored")
+                       "spearman_delta_steps_censored", "control_fixed_plan_rho")
 
 
-def load_closed_loop_table(path: str | Path, method: str = "momo") -> dict[str, dict[str, Any]]:
-    """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps, spearman_delta_steps_censored}}``
-    of ``method``'s plans, read from an ``evaluate --closed-loop`` metrics.json."""
+def load_closed_loop_table(path: str | Path, method: str = "momo", layer: str = "none"
+                           ) -> dict[str, dict[str, Any]]:
+    """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps, ..., control_fixed_plan_rho}}``
+    of ``method``'s plans through execution ``layer`` ("none": as decoded), read from an
+    ``evaluate --closed-loop`` metrics.json."""
     metrics = _read_json(Path(path))
     table = ((metrics.get("closed_loop") or {}).get("table") or {}).get(method)
     if not isinstance(table, Mapping):
         raise ReportError(f"{path} has no closed-loop table for {method!r} "
                           "(was evaluate run with --closed-loop?)")
-    return {tracker: {c: row.get(c) for c in CLOSED_LOOP_COLUMNS} for tracker, row in table.items()}
+    rows = {tracker: per.get(layer, per) for tracker, per in table.items()}  # older tables had no layers
+    return {tracker: {c: row.get(c) for c in CLOSED_LOOP_COLUMNS} for tracker, row in rows.items()}
 
 
 def write_closed_loop_report(out_dir: str | Path, tables: Mapping[str, Mapping[str, Mapping[str, Any]]],
@@ -227,15 +230,15 @@ def write_closed_loop_report(out_dir: str | Path, tables: Mapping[str, Mapping[s
     merged = {**_read_json(out_dir / "closed_loop.json"), **{e: dict(t) for e, t in tables.items()}}
     old = _read_json(out_dir / "closed_loop_provenance.json").get("by_env", {})
     by_env = {**(old if isinstance(old, Mapping) else {}), **{e: dict(provenance) for e in tables}}
-    lines = ["# Point closed loop: MoMo plans executed by a tracker", "",
+    lines = ["# Point closed loop: MoMo plans executed as decoded by a tracker", "",
              "Spearman(Δ, realized CVaR_0.9) should be positive (higher Δ, more risk), success high at "
-             "every Δ, Spearman(Δ, steps to goal) negative (higher Δ, shorter routes). Issue bars on four "
-             "obstacles: ≥ 0.9, ≥ 90 %, ≤ −0.8. Steps are ranked on the queries that reached the goal at "
-             "every Δ; the last column ranks the mean over all rollouts, a failure counted as the step "
-             "budget.", "",
+             "every Δ, Spearman(Δ, steps to goal) negative (higher Δ, shorter routes). Steps are ranked on "
+             "the queries that reached the goal at every Δ; 'censored' ranks the mean over all rollouts, a "
+             "failure counted as the step budget. Fixed-plan ρ: each query's Δ = 0.5 plan executed at every "
+             "Δ (must stay within ±0.3).", "",
              "| env | tracker | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
-             "Spearman(Δ, steps), censored |",
-             "|---|---|---:|---:|---:|---:|"]
+             "Spearman(Δ, steps), censored | fixed-plan ρ |",
+             "|---|---|---:|---:|---:|---:|---:|"]
     for env, trackers in merged.items():
         for tracker, row in trackers.items():
             cells = " | ".join(_fmt(row.get(c)) for c in CLOSED_LOOP_COLUMNS)
