@@ -55,6 +55,7 @@ from momo_rl.cli_errors import run_cli
 from momo_rl.config import REPO_ROOT, ConfigError, check_memory, parse_config, to_dict
 from momo_rl.data.dataset import OfflineDataset, load_dataset
 from momo_rl.data.sampler import PairSampler, VIPSampler
+from momo_rl.envs.base import spec_of_dataset
 from momo_rl.io import (
     ExistsError,
     atomic_write_json,
@@ -173,6 +174,27 @@ def check_batch_fits(cfg: Config, dataset: OfflineDataset) -> None:
                  f"the {cfg.batch_size}×{group} pairs of the {kind} loss", "batch_size")
 
 
+def with_dataset_inputs(cfg: Config, dataset: OfflineDataset) -> Config:
+    """``cfg`` with model.obs_dim set to the data's observation size and, unless the config names one,
+    model.repr_index to the dims the dataset's environment spec lets the representation see (meta.json's
+    ``env_spec``; e.g. the Drone's position and velocity). [] stands for every dim (Point)."""
+    obs_dim = int(dataset.td["observation"].shape[-1])
+    index = list(cfg.model.repr_index)
+    if not index:
+        try:
+            spec = spec_of_dataset(dataset.meta)
+        except ValueError:
+            spec = None  # data of no known environment (hand-made): the encoder sees every dim
+        if spec is not None and spec.obs_dim == obs_dim and spec.repr_index != tuple(range(obs_dim)):
+            index = list(spec.repr_index)
+    model = dataclasses.replace(cfg.model, obs_dim=obs_dim, repr_index=index)
+    try:
+        model.validate()
+    except ValueError as e:
+        raise ConfigError(f"{e} (the dataset's observations have {obs_dim} dims)") from None
+    return dataclasses.replace(cfg, model=model)
+
+
 def _one_writer(train):
     """Run ``train(cfg, ...)`` holding the run directory's lock: a second writer is refused at once."""
 
@@ -273,9 +295,8 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     # ---- data
     dataset = load_dataset(cfg.dataset, "train", verify=cfg.verify_dataset)
     check_batch_fits(cfg, dataset)
-    obs_dim = int(dataset.td["observation"].shape[-1])
-    if cfg.model.obs_dim != obs_dim:
-        cfg = dataclasses.replace(cfg, model=dataclasses.replace(cfg.model, obs_dim=obs_dim))
+    cfg = with_dataset_inputs(cfg, dataset)
+    obs_dim = cfg.model.obs_dim
     run_dir = resolve_run_dir(cfg)
     resume_from = prepare_run_dir(run_dir, cfg) if is_main else None
     config_dict = to_dict(cfg)
@@ -322,6 +343,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
         if "exported_from" in ckpt.extra:
             raise CheckpointError(f"{resume_from} is a weights-only export (no optimizer or RNG state): "
                                   "it loads for planning but cannot resume training")
+        ckpt.config.get("model", {}).setdefault("repr_index", [])  # older runs: the encoder saw every dim
         check_compatible(ckpt, config=config_dict, dataset_hash=dataset.content_hash,
                          kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
         model.load_state_dict(ckpt.state["model"])

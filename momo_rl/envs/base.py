@@ -27,7 +27,8 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["EnvSpec", "get", "lazy", "point_spec", "register", "registered", "spec_for_map"]
+__all__ = ["EnvSpec", "get", "lazy", "point_spec", "register", "registered", "spec_for_map",
+           "spec_of_dataset"]
 
 
 def lazy(target: str) -> Callable[..., Any]:
@@ -162,6 +163,24 @@ def get(name: str) -> EnvSpec:
 
 def registered() -> list[str]:
     return sorted(_REGISTRY)
+
+
+def spec_of_dataset(meta: Any) -> EnvSpec:
+    """The spec a dataset was collected in, from its meta.json: ``env_spec`` when registered, else the
+    Point map it records (``map_file``, then ``map``; datasets written before ``env_spec`` existed)."""
+    candidates = [meta.get(k) for k in ("env_spec", "map_file", "map")]
+    names = [c for c in candidates if isinstance(c, str) and c]
+    for name in names:
+        if name in _REGISTRY:
+            return _REGISTRY[name]
+    errors = []
+    for name in names:  # a Point map known by its YAML (by path or in configs/maps/)
+        try:
+            return spec_for_map(name)
+        except (FileNotFoundError, ValueError, KeyError) as e:
+            errors.append(f"{name!r}: {e}")
+    raise ValueError(f"the dataset's environment is unknown (meta.json env_spec / map_file / map: "
+                     f"{candidates}); {'; '.join(errors) or 'none recorded'}")
 
 
 def spec_for_map(name_or_path: str | Path) -> EnvSpec:

@@ -11,6 +11,9 @@ KINDS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
 class ModelConfig:
     kind: str = "momo"  # momo | ivi | ivi_sa | pca_sa | vip_sa
     obs_dim: int = 4  # observation size before any Δ augmentation
+    # observation dims the encoder sees (the env spec's repr_index, e.g. the Drone's 6 of 18); [] = all
+    # obs_dim dims. Callers always pass full observations: the representation selects these itself.
+    repr_index: list[int] = field(default_factory=list)
     latent_dim: int = 4  # d_z: 4 Point / Manipulator, 6 Drone, 24 Ant
     norm_target: float = 10.0  # c in (1/d_z)·E‖ψ‖² ≤ c and in κ = c/(c+1)
     # encoder ψ: Linear(d_in→width)+swish, n_blocks residual blocks, Linear(width→d_z)
@@ -41,12 +44,21 @@ class ModelConfig:
         for name in ("n_blocks", "film_layers", "embed_layers", "lowrank_layers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"model.{name} must be >= 0, got {getattr(self, name)}")
+        index = list(self.repr_index)
+        if len(set(index)) != len(index) or not all(0 <= i < self.obs_dim for i in index):
+            raise ValueError(f"model.repr_index must list distinct dims in [0, obs_dim={self.obs_dim}), "
+                             f"got {index}")
         if not 1 <= self.rank <= self.latent_dim:
             raise ValueError(f"model.rank must be in [1, latent_dim={self.latent_dim}], got {self.rank}")
         if self.norm_target <= 0:
             raise ValueError(f"model.norm_target must be > 0, got {self.norm_target}")
         if any(k < 1 for k in self.fourier_frequencies):
             raise ValueError(f"model.fourier_frequencies must be positive, got {self.fourier_frequencies}")
+
+    @property
+    def input_dim(self) -> int:
+        """Size of the observation part the encoder sees (len(repr_index), or obs_dim when it is empty)."""
+        return len(self.repr_index) or self.obs_dim
 
 
 @dataclass

@@ -3,6 +3,9 @@
 ``encode(obs, delta)`` gives ψ (ψ_Δ for conditioned kinds), ``transition(delta)`` gives A (A_Δ), and
 ``contrastive_logits`` gives the B×B matrix M[i, j] = −½‖φ(s_i) − ψ(s⁺_j)‖² that the InfoNCE losses of
 ``momo_rl.models.losses`` consume (for MoMo every future j is embedded under the anchor's Δ_i).
+
+Every method takes full observations [..., obs_dim]; the representation itself keeps only the dims its
+config names (``ModelConfig.repr_index``, the env spec's, e.g. the Drone's position and velocity, 6 of 18).
 """
 
 from __future__ import annotations
@@ -52,6 +55,17 @@ def compact_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ..
     return d
 
 
+def observation_selection(repr_index: tuple[int, ...], obs_dim: int) -> slice | list[int] | None:
+    """How to pick ``repr_index`` out of [..., obs_dim]: None (all dims in order: nothing to do), a slice
+    (a contiguous run: a view, no copy) or a list of dims."""
+    if not repr_index or repr_index == tuple(range(obs_dim)):
+        return None
+    lo = repr_index[0]
+    if repr_index == tuple(range(lo, lo + len(repr_index))):
+        return slice(lo, lo + len(repr_index))
+    return list(repr_index)
+
+
 def squared_distance_logits(phi: Tensor, psi: Tensor) -> Tensor:
     """M[..., i, j] = −½‖φ_i − ψ_j‖² for phi [..., B, d] and psi [..., B, d] (one big matmul)."""
     cross = phi @ psi.transpose(-1, -2)
@@ -72,12 +86,15 @@ class Representation(nn.Module):
         cfg.validate()
         self.cfg = cfg
         self.obs_dim, self.latent_dim, self.norm_target = cfg.obs_dim, cfg.latent_dim, cfg.norm_target
+        self.repr_index = tuple(int(i) for i in cfg.repr_index) or tuple(range(cfg.obs_dim))
+        self._selection = observation_selection(self.repr_index, cfg.obs_dim)
 
     def _check_obs(self, obs: Tensor) -> Tensor:
+        """Full observations [..., obs_dim] -> the dims the encoder sees [..., len(repr_index)]."""
         if obs.shape[-1] != self.obs_dim:
             raise ValueError(f"{self.kind} expects observations [..., {self.obs_dim}], "
                              f"got {tuple(obs.shape)}")
-        return obs
+        return obs if self._selection is None else obs[..., self._selection]
 
     def _delta_for(self, obs: Tensor, delta: Tensor | float | None) -> Tensor:
         if delta is None:
@@ -133,7 +150,7 @@ class IvIRepresentation(Representation):
 
     @property
     def input_dim(self) -> int:
-        return self.cfg.obs_dim
+        return self.cfg.input_dim
 
     def _inputs(self, obs: Tensor, delta: Tensor | float | None) -> Tensor:
         return self._check_obs(obs)
@@ -163,7 +180,7 @@ class IvISARepresentation(IvIRepresentation):
 
     @property
     def input_dim(self) -> int:
-        return self.cfg.obs_dim + 1
+        return self.cfg.input_dim + 1
 
     def _inputs(self, obs: Tensor, delta: Tensor | float | None) -> Tensor:
         return torch.cat([self._check_obs(obs), self._delta_for(obs, delta)], dim=-1)
@@ -177,7 +194,7 @@ class MoMoRepresentation(Representation):
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
         super().__init__(cfg)
-        self.encoder = ResidualMLP(cfg.obs_dim, cfg.latent_dim, cfg.width, cfg.n_blocks, cfg.film_inner,
+        self.encoder = ResidualMLP(cfg.input_dim, cfg.latent_dim, cfg.width, cfg.n_blocks, cfg.film_inner,
                                    device=device)
         self.embedding = ConditionEmbedding(cfg.fourier_frequencies, cfg.embed_width, cfg.embed_layers,
                                             cfg.embed_dim, device=device)
@@ -190,16 +207,17 @@ class MoMoRepresentation(Representation):
         """ψ_Δ(obs). Δ is embedded at its own shape, not the observations': one shared Δ (0-d or [1], the
         planner's support embedding) runs the Fourier embedding and the FiLM generator once, and its
         (λ, β) broadcast over all N rows in the encoder; a per-row Δ [N, 1] is embedded row by row."""
-        self._check_obs(obs)
+        obs = self._check_obs(obs)
         if delta is None:
             raise ValueError(f"{self.kind} is preference-conditioned: encode/transition need a Δ")
         d = compact_delta(delta, obs.shape[:-1], obs.device).to(obs.dtype)
         scales, shifts = self.film(self.embedding(d))
         return self.encoder(obs, scales, shifts)
 
-    def encoder_at(self, delta: Tensor | float | None = None) -> FrozenEncoder:
+    def encoder_at(self, delta: Tensor | float | None = None) -> FrozenEncoder | Callable[[Tensor], Tensor]:
         """ψ_Δ at one Δ as a :class:`FrozenEncoder`: the Fourier embedding, the FiLM generator and the block
-        products run once here, not once per :meth:`encode` call."""
+        products run once here, not once per :meth:`encode` call. With a ``repr_index`` that is not every
+        dim, a function that selects those dims of its [N, obs_dim] input and calls the frozen encoder."""
         if delta is None:
             raise ValueError(f"{self.kind} is preference-conditioned: encoder_at needs a Δ")
         d = compact_delta(delta, device=self.lowrank.A0.device).to(self.lowrank.A0.dtype)
@@ -207,7 +225,14 @@ class MoMoRepresentation(Representation):
             raise ValueError(f"encoder_at takes one Δ, got shape {tuple(torch.as_tensor(delta).shape)}")
         with torch.no_grad():
             scales, shifts = self.film(self.embedding(d.reshape(1)))
-        return self.encoder.freeze(scales, shifts)
+        frozen = self.encoder.freeze(scales, shifts)
+        if self._selection is None:
+            return frozen
+
+        def psi(obs: Tensor) -> Tensor:
+            return frozen(self._check_obs(obs))
+
+        return psi
 
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         if delta is None:
@@ -223,8 +248,8 @@ class MoMoRepresentation(Representation):
         anchor and the future's input layer once per future; the K² encoder evaluations of each group
         then run as [K·K, width] matmuls with the FiLM parameters broadcast over the future axis.
         """
-        d = self._delta_for(self._check_obs(anchor), delta)
-        self._check_obs(future)
+        anchor, future = self._check_obs(anchor), self._check_obs(future)
+        d = self._delta_for(anchor, delta)
         e = self.embedding(d)
         scales, shifts = self.film(e)  # each [B, width]
         A = self.lowrank(e)  # [B, d, d]
@@ -252,7 +277,7 @@ class VIPSARepresentation(Representation):
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
         super().__init__(cfg)
-        self.encoder = ResidualMLP(cfg.obs_dim + 1, cfg.latent_dim, cfg.width, cfg.n_blocks, device=device)
+        self.encoder = ResidualMLP(cfg.input_dim + 1, cfg.latent_dim, cfg.width, cfg.n_blocks, device=device)
 
     def encode(self, obs: Tensor, delta: Tensor | float | None = None) -> Tensor:
         return self.encoder(torch.cat([self._check_obs(obs), self._delta_for(obs, delta)], dim=-1))
@@ -275,8 +300,8 @@ class PCASARepresentation(Representation):
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
         super().__init__(cfg)
-        self.register_buffer("mean", torch.zeros(cfg.obs_dim + 1, device=device))
-        self.register_buffer("components", torch.zeros(cfg.latent_dim, cfg.obs_dim + 1, device=device))
+        self.register_buffer("mean", torch.zeros(cfg.input_dim + 1, device=device))
+        self.register_buffer("components", torch.zeros(cfg.latent_dim, cfg.input_dim + 1, device=device))
         self.register_buffer("fitted", torch.zeros((), dtype=torch.bool, device=device))
 
     @torch.no_grad()
