@@ -72,3 +72,17 @@ def test_shard_specs_and_chunk_assignment() -> None:
 def test_more_shards_than_chunks_is_refused(tmp_path) -> None:
     with pytest.raises(ValueError, match="has no chunk"):
         run(tmp_path / "x", "shard=3/4")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="Ray not installed (extra: .[ray])")
+def test_shards_as_ray_tasks_merge_into_the_one_process_dataset(parts, tmp_path) -> None:
+    from momo_rl.data.shards import ray_shards
+
+    config = REPO_ROOT / "configs" / "datasets" / "four_obstacles_tiny.yaml"
+    cfg = load_config(generate_mod.GenerateConfig, [config], [f"out={tmp_path / 'unused'}", *SMALL])
+    made = ray_shards(cfg, 2, tmp_path / "ray", num_cpus=2)  # a local Ray with 2 CPUs, usage stats off
+    assert [p.name for p in made] == ["ray.part0", "ray.part1"]
+    merged = run(tmp_path / "merged", "merge_shards=" + ",".join(map(str, made)))
+    assert hashes(merged) == hashes(parts["one"])
+    with pytest.raises(ValueError, match=r"shards must be an int in \[1, 3\]"):
+        ray_shards(cfg, 4, tmp_path / "too_many")

@@ -189,3 +189,58 @@ def merged_collection(cfg: Any, spec: Any) -> Callable[..., tuple[TensorDict, to
         return td, risk_level, stats
 
     return collect
+
+
+# -- Ray (optional extra: pip install -e ".[ray]") ------------------------------------------------------
+
+
+def _ray_shard_task(map_name: str, seed: int, collect: dict[str, Any], index: int, count: int, out: str,
+                    overwrite: bool) -> str:
+    """One shard as a Ray task: plain values in, the shard's path out (any node that sees ``out``)."""
+    from types import SimpleNamespace
+
+    import torch as _torch
+
+    from momo_rl.config import from_dict
+    from momo_rl.envs import spec_for_map
+    from policies.collect import CollectConfig
+
+    _torch.set_num_threads(1)
+    config = from_dict(CollectConfig, collect)
+    spec = spec_for_map(map_name)
+    check_shardable(spec)
+    run = SimpleNamespace(map=map_name, seed=seed, collect=config)
+    parts = collect_shard(spec.world, config, seed, index, count)
+    n_chunks = len(chunk_jobs(config, seed))
+    return str(write_shard(out, parts, run, index, count, n_chunks, overwrite))
+
+
+def ray_shards(cfg: Any, count: int, out_prefix: str | Path, num_cpus: int | None = None,
+               address: str | None = None) -> list[Path]:
+    """Run the ``count`` shards of ``cfg``'s run as Ray tasks (one CPU each) and return their paths
+    ``<out_prefix>.part<i>``; merge them with ``datasets/generate.py merge_shards=...``.
+
+    ``address`` joins a running cluster (None: a local one with ``num_cpus`` CPUs, usage stats off)."""
+    import os
+
+    n_chunks = len(chunk_jobs(cfg.collect, cfg.seed))
+    if isinstance(count, bool) or not isinstance(count, int) or not 1 <= count <= n_chunks:
+        raise ValueError(f"shards must be an int in [1, {n_chunks}] (the run's chunks), got {count!r}")
+    os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
+    try:
+        import ray
+    except ImportError as e:
+        raise ImportError('ray_shards needs Ray: pip install -e ".[ray]"') from e
+    started = not ray.is_initialized()
+    if started:
+        ray.init(address=address, num_cpus=None if address else num_cpus, include_dashboard=False,
+                 configure_logging=False, log_to_driver=False)
+    try:
+        task = ray.remote(num_cpus=1)(_ray_shard_task)
+        outs = [f"{out_prefix}.part{i}" for i in range(count)]
+        refs = [task.remote(cfg.map, cfg.seed, to_dict(cfg.collect), i, count, out, bool(cfg.overwrite))
+                for i, out in enumerate(outs)]
+        return [Path(p) for p in ray.get(refs)]
+    finally:
+        if started:
+            ray.shutdown()
