@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import sys
 import time
@@ -26,6 +25,7 @@ import torch
 from momo_rl.io import atomic_write_json
 from momo_rl.models import LossConfig, ModelConfig, make_representation
 from momo_rl.models.losses import NormConstraint, conditioned_info_nce_reference, contrastive_loss
+from momo_rl.runs import describe_machine
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -46,16 +46,6 @@ def linear_flops(cfg: ModelConfig, kind: str, batch: int) -> float:
     per_anchor = encoder + film + 2 * (cfg.embed_dim * cfg.lowrank_width + cfg.lowrank_width ** 2
                                        + cfg.lowrank_width * d_z * cfg.rank)
     return 2.0 * (batch * batch * trunk + batch * (per_anchor + d_in * w))
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def time_steps(step, n_warmup: int, n_timed: int, device: torch.device) -> tuple[float, float]:
@@ -120,6 +110,9 @@ def main() -> None:
     ap.add_argument("--negatives-group", type=int, default=0)
     ap.add_argument("--out", default=str(ROOT / "results" / "benchmarks" / "train_step.json"))
     args = ap.parse_args()
+    if args.device.startswith("cuda") and not torch.cuda.is_available():
+        print("bench_train_step: --device cuda but no CUDA device here; nothing measured")
+        return
     if args.threads:
         torch.set_num_threads(args.threads)
     device = torch.device(args.device)
@@ -139,11 +132,8 @@ def main() -> None:
             gflops.setdefault(kind, {})[str(batch)] = round(flops / (t / 1000) / 1e9, 2)
             print(f"{kind:>9}  B={batch:<4d} {t:9.2f} ms/step  (CPU {cpu_t:9.2f} ms)  "
                   f"{flops / 1e9:6.2f} GFLOP  {flops / (t / 1000) / 1e9:7.1f} GFLOP/s", flush=True)
-    machine = {"cpu": cpu_name(), "cores": os.cpu_count(), "threads": torch.get_num_threads(),
-               "torch": torch.__version__, "platform": platform.platform(),
+    machine = {**describe_machine(str(device)),
                "load_average_1min_at_end": round(os.getloadavg()[0], 2)}  # > cores: timings are disturbed
-    if device.type == "cuda":
-        machine["gpu"] = torch.cuda.get_device_name(device)
     result = {"machine": machine, "device": str(device), "ms_per_step": ms, "gflop_per_s": gflops,
               "cpu_ms_per_step": cpu_ms,
               "options": {"compile": args.compile, "compile_mode": args.compile_mode, "bf16": args.bf16,
