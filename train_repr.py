@@ -20,11 +20,8 @@ fitted by one SVD and saved as a step-0 checkpoint.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import os
-import random
-import shutil
 import signal
 import sys
 import threading
@@ -32,7 +29,6 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import torch
 from tqdm import tqdm
 
@@ -56,17 +52,18 @@ from momo_rl.config import REPO_ROOT, ConfigError, check_memory, parse_config, t
 from momo_rl.data.dataset import OfflineDataset, load_dataset
 from momo_rl.data.sampler import PairSampler, VIPSampler
 from momo_rl.envs.base import spec_of_dataset
-from momo_rl.io import (
-    ExistsError,
-    atomic_write_json,
-    check_output_path,
-    check_overwrite,
-    hold_lock,
-    mark_output,
-    remove_temporaries,
-)
+from momo_rl.io import atomic_write_json, check_output_path, hold_lock, remove_temporaries
 from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
 from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
+from momo_rl.runs import (
+    MetricsLog,
+    configure_torch,
+    holds_run,
+    refuse_unless_overwrite,
+    seed_everything,
+    start_fresh,
+    start_wandb,
+)
 
 
 @dataclass
@@ -128,6 +125,7 @@ RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "flush_de
                   "wandb_project", "wandb_mode",
                   "verify_dataset", "out_dir", "dataset")
 METRICS = ("step", "loss", "accuracy", "l2", "multiplier", "steps_per_s", "elapsed_s")
+PROGRAM = "train_repr"
 # What train_repr writes in a run directory (overwrite=true deletes only these; see momo_rl.io)
 RUN_FILES = ("config.json", "metrics.csv", "checkpoints/*", "wandb/*")
 
@@ -141,17 +139,13 @@ def resolve_run_dir(cfg: Config) -> Path:
 def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
     """Refuse to clobber a run; return the checkpoint to resume from (None: start fresh)."""
     check_output_path(run_dir)  # not a file, `.` or a parent of the working directory
-    if run_dir.exists() and any(run_dir.iterdir()):
+    if holds_run(run_dir):
         if cfg.resume:
             remove_temporaries(run_dir)  # a killed run's half-written checkpoint (we hold the lock)
             return latest_checkpoint(run_dir)
-        if not cfg.overwrite:
-            raise ExistsError(f"{run_dir} already holds a run (pass resume=true to continue it or "
-                              f"overwrite=true to replace it)")
-        check_overwrite(run_dir, True, "train_repr", owns=RUN_FILES, legacy=("config.json", "checkpoints"))
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    mark_output(run_dir, "train_repr")
+        refuse_unless_overwrite(run_dir, PROGRAM, cfg.overwrite, RUN_FILES,
+                                legacy=("config.json", "checkpoints"))
+    start_fresh(run_dir, PROGRAM)
     return None
 
 
@@ -209,12 +203,6 @@ def _one_writer(train):
     return locked
 
 
-def seed_everything(seed: int) -> None:
-    random.seed(seed)
-    np.random.seed(seed)  # noqa: NPY002 (seed the legacy global state other code may draw from)
-    torch.manual_seed(seed)
-
-
 def fit_pca(model: Representation, dataset: OfflineDataset, n: int, seed: int) -> None:
     g = torch.Generator().manual_seed(seed)
     rows = torch.randperm(len(dataset), generator=g)[:n]
@@ -223,32 +211,17 @@ def fit_pca(model: Representation, dataset: OfflineDataset, n: int, seed: int) -
     model.fit(obs.to(model.mean.device), delta.to(model.mean.device))
 
 
-def open_metrics(path: Path, resume_step: int) -> tuple[csv.DictWriter, object]:
-    """Append to metrics.csv, dropping rows a killed run logged after the checkpoint it resumes from."""
-    rows = []
-    if path.exists() and resume_step > 0:
-        with path.open() as f:
-            rows = [r for r in csv.DictReader(f) if int(r["step"]) <= resume_step]
-    f = path.open("w", newline="")
-    writer = csv.DictWriter(f, fieldnames=METRICS)
-    writer.writeheader()
-    writer.writerows(rows)
-    f.flush()
-    return writer, f
-
-
-def start_wandb(cfg: Config, run_dir: Path):
-    if not cfg.wandb:
-        return None
-    try:
-        import wandb
-    except ImportError:
-        raise RuntimeError("wandb=true but wandb is not installed: pip install wandb, or wandb=false"
-                           ) from None
-    if cfg.wandb_mode == "online" and not os.environ.get("WANDB_API_KEY"):
-        raise RuntimeError("wandb_mode=online needs WANDB_API_KEY in the environment (no login prompt)")
-    return wandb.init(project=cfg.wandb_project, mode=cfg.wandb_mode, dir=str(run_dir), config=to_dict(cfg),
-                      name=run_dir.name, resume="allow")
+def open_metrics(cfg: Config, run_dir: Path, resume_step: int, is_main: bool) -> MetricsLog:
+    """metrics.csv (and wandb), kept across resumes; ranks other than 0 log into the void: rank 0 logs
+    the global batch's statistics."""
+    if not is_main:
+        return MetricsLog(Path(os.devnull), METRICS, "step")
+    wandb_run = None
+    if cfg.wandb:
+        wandb_run = start_wandb(run_dir, to_dict(cfg), project=cfg.wandb_project, mode=cfg.wandb_mode,
+                                name=run_dir.name, resume="allow")
+    return MetricsLog(run_dir / "metrics.csv", METRICS, "step", resume_step if resume_step > 0 else None,
+                      wandb_run=wandb_run)
 
 
 class StopRequest:
@@ -280,9 +253,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     """Train and return the run directory. ``stop_after`` ends this call after that many steps without a
     final checkpoint, as if the process had been killed (used by the resume test)."""
     cfg.validate()
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.set_flush_denormal(cfg.flush_denormal)
+    configure_torch(cfg.threads, cfg.flush_denormal)
     device = torch.device(cfg.device)
     # launched by torchrun (WORLD_SIZE > 1): this rank's share of each global batch (momo_rl.distributed)
     dist_ctx = distributed.setup(cfg.device)
@@ -378,9 +349,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
         loss_fn = distributed.objective_fn(model, dual, dist_ctx, cfg.loss)  # this rank's share
     grad_params = [p for g in groups for p in g["params"]]
     step_loss = torch.compile(loss_fn, mode=cfg.compile_mode) if cfg.compile else loss_fn
-    # ranks other than 0 log into the void: rank 0 logs the global batch's statistics
-    writer, metrics_file = open_metrics(run_dir / "metrics.csv" if is_main else Path(os.devnull), step)
-    wandb_run = start_wandb(cfg, run_dir) if is_main else None
+    log = open_metrics(cfg, run_dir, step, is_main)
 
     # ---- training loop
     model.train()
@@ -412,10 +381,7 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
                        "accuracy": mean[1] if kind != "vip_sa" else "",
                        "multiplier": float(dual.multiplier) if uses_dual else "",
                        "steps_per_s": window_steps / (now - window_start), "elapsed_s": now - t0}
-                writer.writerow(row)
-                metrics_file.flush()
-                if wandb_run is not None:
-                    wandb_run.log({k: v for k, v in row.items() if v != ""}, step=step)
+                log(row)
                 bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
                                 sps=f"{row['steps_per_s']:.1f}")
                 sums.zero_()
@@ -428,16 +394,16 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
                 print(f"\nstopped at step {step}; checkpoint saved, continue with resume=true")
             if stop.requested or (stop_after is not None and steps_this_call >= stop_after):
                 bar.close()
-                metrics_file.close()
+                log.close(finish_wandb=False)
                 distributed.teardown(dist_ctx)
                 return run_dir
 
     bar.close()
-    metrics_file.close()
+    log.close(finish_wandb=False)
     if latest_checkpoint(run_dir) != checkpoint_path(run_dir, step):
         save(step)
-    if wandb_run is not None:
-        wandb_run.finish()
+    if log.wandb is not None:
+        log.wandb.finish()
     distributed.teardown(dist_ctx)
     if is_main:
         print(f"trained {kind} for {step} steps → {run_dir}")

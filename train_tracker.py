@@ -20,10 +20,8 @@ refused at once; ``overwrite=true`` replaces only a directory this script made.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import json
-import random
 import shutil
 import sys
 import time
@@ -32,15 +30,15 @@ from typing import Any
 
 from momo_rl.cli_errors import UserError, run_cli
 from momo_rl.config import check_memory, parse_config, to_dict
-from momo_rl.io import (
-    ExistsError,
-    atomic_directory,
-    atomic_write_json,
-    check_output_path,
-    check_overwrite,
-    hold_lock,
-    mark_output,
-    remove_temporaries,
+from momo_rl.io import atomic_directory, atomic_write_json, check_output_path, hold_lock, remove_temporaries
+from momo_rl.runs import (
+    MetricsLog,
+    configure_torch,
+    holds_run,
+    refuse_unless_overwrite,
+    seed_everything,
+    start_fresh,
+    start_wandb,
 )
 from policies.tracker_config import TrackerConfig
 
@@ -60,36 +58,15 @@ CSV_FIELDS = ["frames", "updates", "wall_s", "loss_actor", "loss_qvalue", "alpha
 REPLAY_BYTES_PER_FRAME = 1400  # measured ~1.3 kB per stored transition (Point, float32)
 
 
-class CsvLog:
-    """One row per log event in ``metrics.csv``, appended across resumes (rows after ``upto`` frames,
-    logged by a killed run after its last checkpoint, are dropped); optional wandb mirror."""
-
-    def __init__(self, path: Path, use_wandb: bool, cfg: TrackerConfig, upto: int | None = None) -> None:
-        rows = []
-        if path.exists() and upto is not None:
-            with path.open() as f:
-                rows = [r for r in csv.DictReader(f) if int(r["frames"]) <= upto]
-        self.file = path.open("w", newline="")
-        self.writer = csv.DictWriter(self.file, fieldnames=CSV_FIELDS, extrasaction="ignore")
-        self.writer.writeheader()
-        self.writer.writerows(rows)
-        self.wandb = None
-        if use_wandb:
-            import wandb
-
-            self.wandb = wandb.init(mode="offline", dir=str(path.parent), config=to_dict(cfg),
-                                    project="momo-rl", name=f"tracker-{cfg.env.map}-s{cfg.seed}")
-
-    def __call__(self, row: dict[str, float]) -> None:
-        self.writer.writerow(row)
-        self.file.flush()
-        if self.wandb is not None:
-            self.wandb.log(row, step=int(row["frames"]))
-
-    def close(self) -> None:
-        self.file.close()
-        if self.wandb is not None:
-            self.wandb.finish()
+def open_log(out: Path, cfg: TrackerConfig, upto: int | None) -> MetricsLog:
+    """``metrics.csv``, appended across resumes (rows after ``upto`` frames, logged by a killed run after
+    its last checkpoint, are dropped); an offline wandb mirror with ``wandb=true``."""
+    wandb_run = None
+    if cfg.wandb:
+        wandb_run = start_wandb(out, to_dict(cfg), project="momo-rl", mode="offline",
+                                name=f"tracker-{cfg.env.map}-s{cfg.seed}")
+    return MetricsLog(out / "metrics.csv", CSV_FIELDS, "frames", upto, wandb_run=wandb_run,
+                      extrasaction="ignore")
 
 
 def replay_dir(out: Path, step: int) -> Path:
@@ -114,11 +91,8 @@ def prepare_out(out: Path, cfg: TrackerConfig) -> Path | None:
     """Resume from, replace, or refuse the run directory (before any work); the checkpoint to resume."""
     check_output_path(out)
     resume_from = resume_point(out, cfg)
-    if resume_from is None and out.exists() and any(out.iterdir()):
-        if not cfg.overwrite:
-            raise ExistsError(f"{out} already holds a run (pass resume=true to continue it or overwrite=true "
-                              f"to replace it)")
-        check_overwrite(out, True, PROGRAM, owns=RUN_FILES, legacy=("checkpoints", "tracker.pt"))
+    if resume_from is None and holds_run(out):
+        refuse_unless_overwrite(out, PROGRAM, cfg.overwrite, RUN_FILES, legacy=("checkpoints", "tracker.pt"))
     return resume_from
 
 
@@ -140,13 +114,9 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 
 
 def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, float]:
-    import torch
-
     from momo_rl.checkpoint import check_compatible, load_checkpoint
 
-    if cfg.threads:
-        torch.set_num_threads(cfg.threads)
-    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
+    configure_torch(cfg.threads, flush_denormal=True)
     ckpt = None
     if resume_from is not None:
         ckpt = load_checkpoint(resume_from, map_location=cfg.device)
@@ -158,10 +128,7 @@ def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, 
                             f"raise steps above {ckpt.step} to train on")
     run = TrackerRun(cfg, out)  # builds the env first: a bad map fails before the directory exists
     if ckpt is None:
-        if out.exists():
-            shutil.rmtree(out)  # prepare_out allowed it: this program's own run
-        out.mkdir(parents=True, exist_ok=True)
-        mark_output(out, PROGRAM)
+        start_fresh(out, PROGRAM)  # prepare_out allowed replacing it: this program's own run
     else:
         remove_temporaries(out)  # a killed run's half-written checkpoint or replay buffer
         run.restore(ckpt, resume_from)
@@ -180,9 +147,7 @@ class TrackerRun:
         from policies.sac import SACAgent, make_her_buffer
 
         self.cfg, self.out, self.device = cfg, out, torch.device(cfg.device)
-        random.seed(cfg.seed)
-        np.random.seed(cfg.seed)  # noqa: NPY002 (seeds the legacy global state, which checkpoints capture)
-        torch.manual_seed(cfg.seed)
+        seed_everything(cfg.seed)
         self.env = make_goal_env(cfg.env, cfg.num_envs, seed=cfg.seed, device=self.device)
         self.agent = SACAgent(self.env.obs_dim, self.env.action_dim, cfg.env.goal_index, cfg.sac,
                               device=self.device)
@@ -281,7 +246,7 @@ class TrackerRun:
         from tqdm import tqdm
 
         cfg = self.cfg
-        log = CsvLog(self.out / "metrics.csv", cfg.wandb, cfg, upto=self.logged_upto)
+        log = open_log(self.out, cfg, self.logged_upto)
         start, losses = time.perf_counter(), {}
         # a terminal gets a live bar; a log file a line every 30 s (progress=false: none)
         bar = tqdm(total=cfg.steps, initial=self.frames, unit="frame", dynamic_ncols=True, file=sys.stderr,

@@ -19,7 +19,6 @@ from __future__ import annotations
 import importlib.util
 import json
 import os
-import platform
 import sys
 import tempfile
 import time
@@ -34,6 +33,7 @@ from momo_rl.data.dataset import load_dataset
 from momo_rl.data.sampler import sampler_throughput
 from momo_rl.envs import load_map
 from momo_rl.io import atomic_write_json
+from momo_rl.runs import describe_machine
 from policies.collect import collect
 from policies.grid_planner import GridPlanner
 
@@ -58,19 +58,6 @@ class BenchConfig:
     batch_size: int = 256
     sampler_seconds: float = 3.0
     out: str = "results/benchmarks/data.json"
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    system = f"{platform.system()} {platform.release()}"
-    return f"{model}, {os.cpu_count()} cores, {system}, torch {torch.__version__}"
 
 
 def bench_generation(cfg: BenchConfig, gen: Any) -> dict[str, Any]:
@@ -137,7 +124,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     gen = _generate_module()
     result: dict[str, Any] = {
-        "machine": machine(),
+        "machine": describe_machine("cpu"),
         # above the core count, other work shared the CPU and the timings are disturbed
         "load_average_1min": {"start": round(os.getloadavg()[0], 2)},
         "command": "python benchmarks/bench_data.py " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -176,7 +176,9 @@ def measure_rate(world: int, batch: int, steps: int) -> float:
 
 def main() -> None:
     sys.path.insert(0, str(REPO / "benchmarks"))
-    from bench_planning import machine, publish
+    from bench_planning import publish
+
+    from momo_rl.runs import describe_machine
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", default="cpu")
@@ -208,7 +210,7 @@ def main() -> None:
         "steps_per_s": {k: round(v, 3) for k, v in rates.items()},
         "steps_per_s_setup": f"momo, paper architecture, B = {args.batch}, {args.steps} steps, "
                              "1 torch thread per process, synthetic pairs",
-        "machine": machine("cpu"), "load_average_1min_before_after": [round(load_before, 2),
+        "machine": describe_machine("cpu"), "load_average_1min_before_after": [round(load_before, 2),
                                                                       round(os.getloadavg()[0], 2)],
     }
     publish(result, args.out)

@@ -39,9 +39,10 @@ def finish(*procs: subprocess.Popen) -> None:
 
 
 def main() -> None:
-    from bench_planning import machine, publish
+    from bench_planning import publish
 
     from momo_rl.data.dataset import load_dataset
+    from momo_rl.runs import describe_machine
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--shards", type=int, default=2)
@@ -76,7 +77,7 @@ def main() -> None:
         "one_process_s": round(one_s, 2), "shards_parallel_s": round(shards_s, 2),
         "merge_s": round(merge_s, 2),
         "setup": "configs/datasets/four_obstacles_tiny.yaml, shards as plain processes started together",
-        "machine": machine("cpu"), "load_average_1min_before_after": [round(load_before, 2),
+        "machine": describe_machine("cpu"), "load_average_1min_before_after": [round(load_before, 2),
                                                                       round(os.getloadavg()[0], 2)],
     }
     publish(result, args.out)

@@ -33,7 +33,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -50,25 +49,9 @@ from momo_rl.io import atomic_write_json
 from momo_rl.models.config import ModelConfig
 from momo_rl.models.representation import make_representation
 from momo_rl.planning import GridIndexConfig, MoMoPlanner, gauss_markov_waypoints
+from momo_rl.runs import describe_machine
 
 REPO = Path(__file__).resolve().parent.parent
-
-
-def cpu_name() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
-
-
-def machine(device: str) -> str:
-    if device.startswith("cuda"):
-        return f"{torch.cuda.get_device_name(device)} (torch {torch.__version__})"
-    threads = torch.get_num_threads()
-    return f"{cpu_name()}, {os.cpu_count()} logical CPUs, {threads} torch threads (torch {torch.__version__})"
 
 
 def timed(fn: Callable[[], object], device: str) -> float:
@@ -332,7 +315,7 @@ def main() -> None:
     }
 
     result = {
-        "machine": machine(device),
+        "machine": describe_machine(device),
         "device": device,
         "threads": torch.get_num_threads(),
         "support_states": args.support,

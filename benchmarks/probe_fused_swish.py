@@ -22,11 +22,12 @@ from pathlib import Path
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planning import REPO, gemm_gflops, machine, publish, support_states  # noqa: E402
+from bench_planning import REPO, gemm_gflops, publish, support_states  # noqa: E402
 
 from momo_rl.models.config import ModelConfig  # noqa: E402
 from momo_rl.models.encoders import FrozenEncoder  # noqa: E402
 from momo_rl.models.representation import make_representation  # noqa: E402
+from momo_rl.runs import describe_machine  # noqa: E402
 
 KERNEL = r"""
 #include <torch/extension.h>
@@ -120,7 +121,7 @@ def main() -> None:
             fn()
             runs.append((time.perf_counter() - t) * 1e3)
     result = {
-        "machine": machine("cpu"),
+        "machine": describe_machine("cpu"),
         "threads": torch.get_num_threads(),
         "support_states": args.support,
         "library_encode_ms": round(statistics.median(library_ms), 3),

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import functools
 import json
-import platform
 import sys
 import time
 from dataclasses import dataclass, field, make_dataclass
@@ -36,6 +35,7 @@ from momo_rl.data.dataset import DATASET_FILES, DATASET_PROGRAM, load_dataset, w
 from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
 from momo_rl.io import ExistsError, check_output_path, check_overwrite, hold_lock, remove_stale_partials
+from momo_rl.runs import describe_machine
 from policies.collect import CollectConfig
 
 
@@ -153,7 +153,7 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
             "seconds": round(collect_s, 2),
             "transitions_per_s": round(stats.transitions / max(collect_s, 1e-9), 1),
         },
-        "machine": f"{platform.node()} {platform.machine()} python {platform.python_version()}",
+        "machine": describe_machine("cpu"),
     }
     t1 = time.perf_counter()
     path = write_dataset(

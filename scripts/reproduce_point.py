@@ -36,7 +36,6 @@ import argparse
 import fcntl
 import json
 import os
-import platform
 import shlex
 import shutil
 import subprocess
@@ -58,6 +57,7 @@ from momo_rl.evaluation.report import (  # noqa: E402
     write_report,
 )
 from momo_rl.io import atomic_write_json  # noqa: E402
+from momo_rl.runs import describe_machine  # noqa: E402
 
 MAPS = ("four_obstacles", "contour", "apartment")
 METHODS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
@@ -290,12 +290,7 @@ class Pipeline:
 
 
 def machine() -> dict[str, Any]:
-    import torch
-
-    return {"host": platform.node(), "platform": platform.platform(), "cpu": platform.processor() or None,
-            "cpu_count": os.cpu_count(), "python": platform.python_version(), "torch": torch.__version__,
-            "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-            "git_commit": git_commit()}
+    return {**describe_machine(), "git_commit": git_commit()}
 
 
 def dataset_facts(path: Path) -> dict[str, Any]:

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import platform
 import re
 import sys
 from collections.abc import Sequence
@@ -38,6 +37,7 @@ import torch
 from momo_rl.checkpoint import CheckpointError, check_dataset_env
 from momo_rl.checkpoint import map_name as _normalise_map
 from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
+from momo_rl.runs import describe_machine
 
 DEFAULT_RANGE_POINTS = 11
 PROGRAM = "evaluate"  # the name in the output folder's ownership marker
@@ -274,6 +274,45 @@ def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, An
     return rep, info
 
 
+def load_methods(args: argparse.Namespace, dataset: Any, device: str
+                 ) -> tuple[dict[str, list[tuple[str, Any]]], list[tuple[str, Any]], dict[str, list[Any]]]:
+    """(methods {name: [(path, representation)] per seed}, IvI references [(path, representation)], what
+    was loaded {name: [info]}) of the command's checkpoint flags, each checked against the dataset."""
+    checkpoints = [(None, p) for p in args.checkpoint] + list(parse_named(args.checkpoints))
+    methods: dict[str, list[tuple[str, Any]]] = {}
+    loaded: dict[str, list[dict[str, Any]]] = {}
+    for name, path in checkpoints:
+        rep, info = load_method(path, dataset, device)
+        key = name or str(rep.kind)
+        methods.setdefault(key, []).append((path, rep))
+        loaded.setdefault(key, []).append(info)
+    ivi = []
+    for path in args.ivi:
+        rep, info = load_method(path, dataset, device)
+        if rep.kind != "ivi":
+            raise EvaluationError(f"--ivi {path} holds a {rep.kind!r} representation, not 'ivi'")
+        ivi.append((path, rep))
+        if "ivi" not in methods:
+            loaded.setdefault("ivi", []).append(info)
+    return methods, ivi, loaded
+
+
+def environment_spec(args: argparse.Namespace, dataset: Any) -> Any:
+    """The dataset's environment spec (meta.json ``env_spec``) when it is not a Point map, else None (the
+    grid-map path: ``--map`` or the map the dataset records)."""
+    from momo_rl.envs.base import spec_of_dataset
+    from momo_rl.envs.maps import GridMap
+
+    name = dataset.meta.get("env_spec")
+    if not isinstance(name, str) or args.map:
+        return None
+    try:
+        spec = spec_of_dataset(dataset.meta)
+    except ValueError:
+        return None  # a Point map known only by its recorded map name: the grid-map path reports it
+    return None if isinstance(spec.world, GridMap) else spec
+
+
 def _validate_args(args: argparse.Namespace) -> None:
     if not (args.checkpoint or args.checkpoints or args.ivi):
         raise EvaluationError(
@@ -314,6 +353,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         dataset = load_dataset(args.dataset, split="held", verify=not args.no_verify)
     except (DatasetError, FileNotFoundError) as e:
         raise EvaluationError(f"--dataset {args.dataset}: {e}") from None
+    spec = environment_spec(args, dataset)
+    if spec is not None:  # not a Point map: planned and scored through the spec (momo_rl.evaluation.spec)
+        from momo_rl.evaluation.spec import run_spec
+
+        return run_spec(args, dataset, spec, deltas)
     map_name = args.map or dataset.meta.get("map")
     if not map_name:
         raise EvaluationError(f"dataset {args.dataset} records no 'map' in meta.json; pass --map NAME")
@@ -328,23 +372,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     ):
         raise EvaluationError(f"--map {args.map!r} is not the dataset's map {dataset.meta['map']!r}")
 
-    checkpoints = [(None, p) for p in args.checkpoint] + list(parse_named(args.checkpoints))
-    methods: dict[str, list[tuple[str, Any]]] = {}
-    loaded: dict[str, list[dict[str, Any]]] = {}
-    for name, path in checkpoints:
-        rep, info = load_method(path, dataset, device)
-        key = name or str(rep.kind)
-        methods.setdefault(key, []).append((path, rep))
-        loaded.setdefault(key, []).append(info)
-    ivi = []
-    for path in args.ivi:
-        rep, info = load_method(path, dataset, device)
-        if rep.kind != "ivi":
-            raise EvaluationError(f"--ivi {path} holds a {rep.kind!r} representation, not 'ivi'")
-        ivi.append((path, rep))
-        if "ivi" not in methods:
-            loaded.setdefault("ivi", []).append(info)
-
+    methods, ivi, loaded = load_methods(args, dataset, device)
     queries = sample_queries(
         dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1, grid_map=grid_map, device=device
     )
@@ -396,7 +424,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             },
             "sse_reference": [p for p, _ in ivi] or None,
             "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
-            "machine": f"{platform.node()} {platform.machine()} {platform.processor() or ''}".strip(),
+            "machine": describe_machine(str(device)),
             "torch": torch.__version__,
             "device": str(device),
         },
