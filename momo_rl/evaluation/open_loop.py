@@ -121,7 +121,7 @@ class OpenLoopSetup:
     """What every method is planned and scored on (built once per ``evaluate`` run)."""
 
     dataset: Any  # the held-out split: source of queries and (minus the query trajectories) the support
-    grid_map: Any
+    grid_map: Any  # a Point GridMap; None for other environments (then ``geometry`` is required)
     queries: QuerySet
     deltas: Sequence[float]
     n_waypoints: int = 12
@@ -133,13 +133,24 @@ class OpenLoopSetup:
     routes: RouteQueries | None = None
     plan_index: Sequence[int] = (0, 1)  # observation dims of a waypoint's position
     alpha: float = 0.9  # CVaR level of the path risk (the dataset's)
-    geometry: PathGeometry | None = None  # default: map_geometry(grid_map)
+    geometry: PathGeometry | None = None  # default: map_geometry(grid_map); else e.g. spec_geometry(spec)
     retrieval: bool = True  # add the "retrieval" baseline (needs an IvI reference)
 
     def __post_init__(self) -> None:
+        if self.geometry is None and self.grid_map is None:
+            raise ValueError("OpenLoopSetup needs a grid_map or a geometry (momo_rl.evaluation.paths)")
         self.geometry = self.geometry or map_geometry(self.grid_map)
         self.support = support_rows(len(self.dataset), self.max_support, self.seed,
                                     exclude=query_rows(self.dataset, self.queries))
+
+
+def waypoint_costs(setup: OpenLoopSetup, plans: np.ndarray) -> np.ndarray:
+    """The paper's plan cost [...] of plans [..., n, obs_dim]: Σ δ over the n decoded waypoints (Point:
+    the map's ``risk_cost``; without a grid map, the geometry's δ of the waypoints' positions)."""
+    points = plans[..., list(setup.plan_index)]
+    if setup.grid_map is not None:
+        return plan_costs(points, setup.grid_map)
+    return np.asarray(setup.geometry.cost(points), dtype=np.float64).sum(-1)
 
 
 def plan_paths(setup: OpenLoopSetup, start: torch.Tensor, plans: np.ndarray, goal: torch.Tensor
@@ -165,7 +176,7 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
     own = own.cpu().numpy()
     result = MethodResult(
         name=name, kind=str(rep.kind), source=source, plans=plans,
-        costs=plan_costs(plans[..., list(setup.plan_index)], setup.grid_map),
+        costs=waypoint_costs(setup, plans),
         sse=waypoint_sse(own, targets), sse_plans=own, path=plan_paths(setup, q.start, plans, q.goal),
     )
     if setup.routes is not None and len(setup.routes):
@@ -270,7 +281,7 @@ def retrieval_result(setup: OpenLoopSetup, ivi_result: MethodResult) -> MethodRe
     plans = repair(q.start, q.goal, ivi_result.plans)
     result = MethodResult(
         name="retrieval", kind="retrieval", source=f"{ivi_result.source} + Δ-matched passages", plans=plans,
-        costs=plan_costs(plans[..., list(setup.plan_index)], setup.grid_map),
+        costs=waypoint_costs(setup, plans),
         sse=np.full(len(q), np.nan), sse_plans=np.zeros((0,)), path=plan_paths(setup, q.start, plans, q.goal),
     )
     if ivi_result.route_plans is not None and setup.routes is not None:

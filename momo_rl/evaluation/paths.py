@@ -15,7 +15,7 @@ per-state cost δ; a point inside an obstacle costs the maximum δ. Per plan:
 
 The geometry is asked through :class:`PathGeometry` (positions [..., d] → costs, distances, occupancy), so
 the same code costs a 2-D Point plan and a plan in any other planning space; :func:`map_geometry` adapts a
-Point ``GridMap``.
+Point ``GridMap``, :func:`spec_geometry` any environment spec (the Drone's 3-D positions).
 """
 
 from __future__ import annotations
@@ -67,6 +67,30 @@ class MapGeometry:
 
 def map_geometry(grid_map: Any) -> MapGeometry:
     return MapGeometry(grid_map)
+
+
+@dataclass(frozen=True)
+class SpecGeometry:
+    """:class:`PathGeometry` of any environment spec (``momo_rl.envs.EnvSpec``): δ from the spec's cost of
+    planning points, clearance from the spec's (clipped at 0), blocked where that clearance is ≤ 0 (the
+    Drone: inside the column or below the floor)."""
+
+    spec: Any
+    max_cost: float = 1.0  # δ inside an obstacle; the specs' δ are clipped to [0, 1]
+
+    def cost(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(self.spec.point_cost(np.asarray(points, dtype=np.float64)), dtype=np.float64)
+
+    def clearance(self, points: np.ndarray) -> np.ndarray:
+        distance = self.spec.clearance(np.asarray(points, dtype=np.float64))
+        return np.maximum(np.asarray(distance, dtype=np.float64), 0.0)
+
+    def blocked(self, points: np.ndarray) -> np.ndarray:
+        return np.asarray(self.spec.clearance(np.asarray(points, dtype=np.float64)), dtype=np.float64) <= 0
+
+
+def spec_geometry(spec: Any) -> SpecGeometry:
+    return SpecGeometry(spec, float(spec.extras.get("max_cost", 1.0)))
 
 
 @dataclass

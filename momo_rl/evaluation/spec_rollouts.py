@@ -1,0 +1,167 @@
+"""Closed loop for environments that are not Point maps: the spec's simulator and reference tracker.
+
+:func:`rollout_function` dispatches on the spec: the Drone's plans are flown by its geometric (Lee SE(3))
+controller through :class:`~policies.drone_control.DroneWaypointFollower` (``spec.make_tracker``) in the
+spec's batched MuJoCo simulator (``spec.make_simulator``), every rollout of a batch in one model. The
+follower gets each plan's waypoints then the goal; it moves on to the next waypoint inside
+``switch_radius`` or after ``waypoint_steps`` steps on one; a rollout succeeds once it is heading for the
+goal and within ``goal_radius`` of it. Per step the δ of the state reached (the spec's cost, what the
+dataset labels are made of) and contact with the column or the floor are recorded; the result is the
+Point closed loop's :class:`~momo_rl.evaluation.rollouts.Rollouts` (realised CVaR_α, success, steps).
+
+:func:`evaluate_spec_closed_loop` runs each chosen method's plans as decoded (no execution layer: the
+grid-map layers need an occupancy grid), with the same controls as the Point closed loop: the fixed plan
+(each query's Δ = 0.5 plan executed at every Δ; ``fixed_plan_rho``) and IvI's ΔC of realised CVaR.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import torch
+
+from momo_rl.data.cvar import cvar
+from momo_rl.evaluation.closed_loop import ClosedLoopConfig, fixed_plan_rho, summarize_closed_loop
+from momo_rl.evaluation.rollouts import RolloutConfig, Rollouts
+
+__all__ = ["SPEC_ROLLOUTS", "evaluate_spec_closed_loop", "roll_out_drone", "rollout_function"]
+
+TRACKER = "geometric"  # the name the report gives the spec's reference tracker
+HEADLINE = ("spearman_delta_cvar", "min_success", "spearman_delta_steps", "spearman_delta_steps_censored",
+            "control_fixed_plan_rho", "control_ivi_delta_c")
+
+
+def _advance_stuck(tracker: Any, plans: list[np.ndarray], offset: np.ndarray, steps_on: np.ndarray,
+                   waypoint_steps: int) -> None:
+    """Hand the follower the rest of a plan past a waypoint it has spent ``waypoint_steps`` steps on."""
+    for k in np.flatnonzero((steps_on >= waypoint_steps) & ~tracker.last):
+        offset[k] += int(tracker.index[k]) + 1
+        tracker.assign([k], [plans[k][offset[k]:]])
+        steps_on[k] = 0
+
+
+def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: np.ndarray,
+                   cfg: RolloutConfig | None = None) -> Rollouts:
+    """B Drone rollouts at once: ``starts`` [B, 3], ``waypoints`` [B, n, 3], ``goals`` [B, 3] (positions)."""
+    cfg = cfg or RolloutConfig()
+    cfg.validate()
+    starts, goals = np.asarray(starts, dtype=np.float64), np.asarray(goals, dtype=np.float64)
+    waypoints = np.asarray(waypoints, dtype=np.float64)
+    b, t_max = len(starts), cfg.max_steps
+    if b == 0:
+        raise ValueError("no rollouts: starts is empty")
+    sim, tracker = spec.make_simulator(b), spec.make_tracker(b)
+    tracker.switch_radius = cfg.switch_radius
+    plans = [np.concatenate([w, g[None]]) for w, g in zip(waypoints, goals)]
+    sim.reset(np.arange(b), starts)
+    tracker.assign(range(b), plans)
+    positions = np.zeros((b, t_max + 1, 3))
+    costs, contact = np.zeros((b, t_max)), np.zeros((b, t_max), dtype=bool)
+    index = np.zeros((b, t_max), dtype=np.int64)
+    offset, steps_on = np.zeros(b, dtype=np.int64), np.zeros(b, dtype=np.int64)
+    steps, finished = np.full(b, t_max, dtype=np.int64), np.zeros(b, dtype=bool)
+    tic = time.perf_counter()
+    obs = sim.observation().astype(np.float64)
+    positions[:, 0] = obs[:, :3]
+    t = 0
+    for t in range(t_max):
+        before = offset + tracker.index
+        sim.step(tracker(obs[:, :3], obs[:, 3:6]))
+        obs = sim.observation().astype(np.float64)
+        positions[:, t + 1] = obs[:, :3]
+        costs[:, t], _, contact[:, t] = sim.safety()
+        steps_on = np.where(offset + tracker.index == before, steps_on + 1, 0)
+        index[:, t] = offset + tracker.index
+        arrived = tracker.last & (np.linalg.norm(obs[:, :3] - goals, axis=-1) <= cfg.goal_radius) & ~finished
+        steps[arrived] = t + 1
+        finished |= arrived
+        if finished.all():
+            break
+        _advance_stuck(tracker, plans, offset, steps_on, cfg.waypoint_steps)
+    used = t + 1
+    cost_t, contact_t = torch.as_tensor(costs[:, :used]), torch.as_tensor(contact[:, :used])
+    steps_t = torch.as_tensor(steps)
+    valid = torch.arange(used) < steps_t[:, None]
+    return Rollouts(
+        positions=torch.as_tensor(positions[:, : used + 1], dtype=torch.float32),
+        costs=cost_t.float(),
+        contact=contact_t,
+        waypoint_index=torch.as_tensor(index[:, :used]),
+        steps=steps_t,
+        success=torch.as_tensor(finished),
+        cvar=cvar(cost_t, cfg.alpha, lengths=steps_t.clamp(max=used)).float(),
+        total_cost=(cost_t * valid).sum(1).float(),
+        contact_steps=(contact_t & valid).sum(1),
+        wall_s=time.perf_counter() - tic,
+    )
+
+
+SPEC_ROLLOUTS: dict[str, Callable[..., Rollouts]] = {"drone": roll_out_drone}
+
+
+def rollout_function(spec: Any) -> Callable[..., Rollouts]:
+    """The closed-loop rollout of ``spec`` (``SPEC_ROLLOUTS`` by name); ValueError when it has none."""
+    try:
+        return SPEC_ROLLOUTS[spec.name]
+    except KeyError:
+        raise ValueError(f"no closed-loop rollout for environment {spec.name!r} "
+                         f"(known: {', '.join(sorted(SPEC_ROLLOUTS))})") from None
+
+
+def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig) -> dict[str, Any]:
+    """Plans [Q, K, n, obs_dim] of the setup's queries at its K Δ, flown and summarised per Δ."""
+    idx = list(setup.plan_index)
+    q, k = plans.shape[:2]
+    start = np.repeat(setup.queries.start[:, idx].cpu().double().numpy(), k, 0)
+    goal = np.repeat(setup.queries.goal[:, idx].cpu().double().numpy(), k, 0)
+    r = rollout_function(spec)(spec, start, plans[..., idx].reshape(q * k, plans.shape[2], -1), goal,
+                               cfg.rollout)
+    s = summarize_closed_loop(r, q, list(setup.deltas), n_boot=cfg.bootstrap, seed=cfg.seed)
+    s["wall_s"] = round(r.wall_s, 2)
+    return s
+
+
+def _fixed_plans(plans: np.ndarray, deltas: list[float], control_delta: float) -> np.ndarray:
+    j = int(np.argmin(np.abs(np.asarray(deltas) - control_delta)))
+    return np.repeat(plans[:, j : j + 1], plans.shape[1], axis=1)
+
+
+def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any]], cfg: ClosedLoopConfig
+                              ) -> dict[str, Any]:
+    """Each chosen method's plans (first training seed) flown by the spec's tracker, with the controls;
+    the report has the Point closed loop's shape (methods → tracker → layer "none" → row, and a table)."""
+    cfg.validate()
+    deltas = list(setup.deltas)
+    methods = [m for m in cfg.methods if m in results]
+    report: dict[str, Any] = {"methods": {}}
+    tic, ivi_row = time.perf_counter(), None
+    for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control
+        plans = results[method][0].plans
+        row = _execute(spec, setup, plans, cfg)
+        fixed = _execute(spec, setup, _fixed_plans(plans, deltas, cfg.control_delta), cfg)
+        row["control_fixed_plan_rho"] = fixed_plan_rho(fixed, deltas)
+        row["control_fixed_plan"] = {"spearman_delta_cvar": fixed["spearman_delta_cvar"],
+                                     "min_success": fixed["min_success"],
+                                     "realized_cvar_by_delta": {d: v["mean"] for d, v in
+                                                                fixed["realized_cvar"]["by_delta"].items()}}
+        if method == "ivi":
+            ivi_row = row
+        row["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
+        report["methods"][method] = {TRACKER: {"none": row}}
+    report["protocol"] = {
+        **dataclasses.asdict(cfg.rollout), "env": spec.name, "queries": len(setup.queries), "deltas": deltas,
+        "trackers": {TRACKER: "the spec's reference tracker (Drone: Lee SE(3) controller + waypoint "
+                              "follower)"},
+        "layers": ["none"], "methods": methods,
+        "skipped": {"grid_detour": "needs an occupancy grid", "sac": "no SAC tracker for this env here"},
+        "controls": f"fixed plan: each query's Δ = {cfg.control_delta} plan at every Δ; ivi: IvI's plans",
+        "costs": "δ (the spec's cost) of the state reached at each step, up to arrival (or max_steps)",
+    }
+    report["wall_s"] = round(time.perf_counter() - tic, 1)
+    report["table"] = {m: {t: {lname: {k: row.get(k) for k in HEADLINE} for lname, row in per_layer.items()}
+                           for t, per_layer in per.items()} for m, per in report["methods"].items()}
+    return report
