@@ -29,6 +29,8 @@ import torch
 from scipy.stats import rankdata
 from torch import Tensor, nn
 
+from momo_rl.preference import check_delta
+
 DEFAULT_DELTAS = tuple(round(0.1 * i, 1) for i in range(11))
 PROCRUSTES_CONVENTION = ("each embedding centred and scaled to unit RMS norm, then the orthogonal map "
                          "(rotation or reflection) minimising the residual; RMS residual per state")
@@ -52,8 +54,9 @@ class AnalysisProtocol:
             raise ValueError(f"k must be in [1, n_states - 1 = {self.n_states - 1}], got {self.k}")
         if self.n_pairs < 2:
             raise ValueError(f"n_pairs must be >= 2, got {self.n_pairs}")
-        if not self.deltas or any(not 0.0 <= d <= 1.0 for d in self.deltas):  # NaN fails too
-            raise ValueError(f"deltas must be a non-empty list of values in [0, 1], got {list(self.deltas)}")
+        if not self.deltas:
+            raise ValueError("deltas must be a non-empty list of values in [0, 1], got []")
+        check_delta(list(self.deltas), "deltas")
 
 
 @dataclass

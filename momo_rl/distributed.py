@@ -30,9 +30,10 @@ import torch.distributed as dist
 from torch import Tensor, nn
 
 from momo_rl.models.losses import NormConstraint, info_nce, ivi_code_info_nce
-from momo_rl.models.representation import squared_distance_logits
+from momo_rl.models.representation import REPRESENTATIONS, squared_distance_logits
 
-SUPPORTED_KINDS = ("momo", "ivi", "ivi_sa")
+# the representations trained by InfoNCE with the norm dual (not VIP-SA, not the fitted PCA-SA)
+SUPPORTED_KINDS = tuple(k for k, c in REPRESENTATIONS.items() if c.trained_by == "contrastive")
 
 
 class _AllGather(torch.autograd.Function):
@@ -160,7 +161,7 @@ def local_logits(model: nn.Module, anchor: Tensor, future: Tensor, delta: Tensor
     """(this rank's rows of M [n, B] in global column order, ψ of its anchors [n, d], ψ of its positive
     futures [n, d]) for its n local pairs."""
     n = anchor.shape[0]
-    if model.kind == "momo":
+    if model.modulated:
         # futures are inputs: gathered without gradient, then encoded here under these anchors' Δ. Own
         # futures first, so the diagonal of the [n, B] block is each anchor's own positive.
         everyone = _gather_plain(future)

@@ -228,7 +228,7 @@ def test_momo_shared_delta_equals_the_expanded_per_row_path(film_inner):
     per_row = torch.rand(33, 1)
     rows = torch.stack([m.encode(obs[i], per_row[i]) for i in range(33)])
     torch.testing.assert_close(m.encode(obs, per_row), rows, rtol=1e-5, atol=1e-6)
-    # broadcasting keeps check_delta's rules: [B, 1, 1] Δ against [B, K, d] obs; a mismatch is named
+    # broadcasting keeps delta_column's rules: [B, 1, 1] Δ against [B, K, d] obs; a mismatch is named
     grid = torch.randn(5, 3, 4)
     d5 = torch.rand(5, 1, 1)
     torch.testing.assert_close(m.encode(grid, d5), m.encode(grid, d5.expand(5, 3, 1)), rtol=1e-5, atol=1e-6)

@@ -38,6 +38,7 @@ class LinearMoMo(nn.Module):
 
     kind = "momo"
     conditioned = True
+    state_augmented = False
     plans_by = "gauss_markov"
 
     def __init__(self, obs_dim: int = 4, latent_dim: int = 4, seed: int = 0, norm_target: float = 10.0):
@@ -67,6 +68,7 @@ class LinearIvI(nn.Module):
 
     kind = "ivi"
     conditioned = False
+    state_augmented = False
     plans_by = "gauss_markov"
 
     def __init__(self, obs_dim: int = 4, latent_dim: int = 4, seed: int = 1, norm_target: float = 10.0):
@@ -87,6 +89,7 @@ class LinearSA(nn.Module):
     """State augmentation: ψ([s; Δ]) = W [s; Δ]; plans by the solve (ivi_sa) or by interpolation (pca_sa)."""
 
     conditioned = True
+    state_augmented = True
 
     def __init__(self, kind: str = "ivi_sa", obs_dim: int = 4, latent_dim: int = 4, seed: int = 2):
         super().__init__()
@@ -427,7 +430,7 @@ def test_bad_preference_raises(bad: float) -> None:
     support_obs, support_delta = make_support()
     planner = MoMoPlanner(LinearMoMo(), support_obs, support_delta)
     s0, sg = queries(2)
-    with pytest.raises(ValueError, match="delta must be in \\[0, 1\\]"):
+    with pytest.raises(ValueError, match="delta must lie in \\[0, 1\\]"):
         planner.plan(s0, sg, torch.tensor([0.2, bad]))
 
 

@@ -37,6 +37,7 @@ import torch
 from momo_rl.checkpoint import CheckpointError, check_dataset_env
 from momo_rl.checkpoint import map_name as _normalise_map
 from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
+from momo_rl.preference import check_delta
 from momo_rl.runs import describe_machine
 
 DEFAULT_RANGE_POINTS = 11
@@ -59,8 +60,10 @@ def parse_deltas(spec: str) -> list[float]:
             v = float(text)
         except ValueError:
             raise EvaluationError(f"--delta {spec!r}: {text.strip()!r} is not a number") from None
-        if math.isnan(v) or not 0.0 <= v <= 1.0:
-            raise EvaluationError(f"--delta {spec!r}: preference Δ must lie in [0, 1], got {text.strip()}")
+        try:
+            check_delta(v)
+        except ValueError as e:
+            raise EvaluationError(f"--delta {spec!r}: {e}") from None
         return v
 
     if ".." in spec:

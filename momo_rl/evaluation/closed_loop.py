@@ -34,6 +34,7 @@ from momo_rl.evaluation.metrics import rank_correlation, summarize_costs
 from momo_rl.evaluation.rollouts import RolloutConfig, Rollouts, make_tracker, roll_out
 from momo_rl.evaluation.routes import classify, route_summary
 from momo_rl.planning.execution import ExecutionLayer, make_layer
+from momo_rl.preference import check_delta
 
 __all__ = ["ClosedLoopConfig", "ClosedLoopInputs", "evaluate", "fixed_plan_rho", "summarize_closed_loop"]
 
@@ -58,8 +59,7 @@ class ClosedLoopConfig:
         for name in self.layers:
             if name not in LAYERS:
                 raise ValueError(f"unknown execution layer {name!r}: choose from {', '.join(LAYERS)}")
-        if not 0.0 <= self.control_delta <= 1.0:
-            raise ValueError(f"control_delta must lie in [0, 1], got {self.control_delta}")
+        check_delta(self.control_delta, "control_delta")
 
 
 @dataclass

@@ -26,14 +26,15 @@ from typing import Any
 import numpy as np
 from scipy import stats
 
+from momo_rl.preference import check_delta
+
 
 def _as_costs(costs: Any, deltas: Any) -> tuple[np.ndarray, np.ndarray]:
     c = np.asarray(costs, dtype=np.float64)
     d = np.asarray(deltas, dtype=np.float64).reshape(-1)
     if c.ndim != 2 or c.shape[1] != d.shape[0] or c.shape[0] == 0:
         raise ValueError(f"costs must be [queries, len(deltas)] = [Q, {d.shape[0]}], Q > 0; got {c.shape}")
-    if np.isnan(d).any() or (d < 0).any() or (d > 1).any():
-        raise ValueError(f"deltas must lie in [0, 1], got {d.tolist()}")
+    check_delta(d, "deltas")
     if d.shape[0] > 1 and not (np.diff(d) > 0).all():
         raise ValueError(f"deltas must be strictly increasing, got {d.tolist()}")
     if not np.isfinite(c).all():

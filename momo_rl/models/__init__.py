@@ -8,11 +8,13 @@ from momo_rl.models.representation import (
     PCASARepresentation,
     Representation,
     VIPSARepresentation,
-    check_delta,
     make_representation,
+    representation_class,
 )
+from momo_rl.preference import check_delta
 
 __all__ = [
     "KINDS", "LossConfig", "ModelConfig", "Representation", "IvIRepresentation", "IvISARepresentation",
     "MoMoRepresentation", "PCASARepresentation", "VIPSARepresentation", "check_delta", "make_representation",
+    "representation_class",
 ]

@@ -19,10 +19,11 @@ from torch import Tensor, nn
 from momo_rl.models.conditioning import ConditionEmbedding, FiLMGenerator, LowRankTransition
 from momo_rl.models.config import ModelConfig
 from momo_rl.models.encoders import FrozenEncoder, ResidualMLP
+from momo_rl.preference import check_delta
 
 
-def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
-                device: torch.device | str | None = None) -> Tensor:
+def delta_column(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
+                 device: torch.device | str | None = None) -> Tensor:
     """Validate Δ ∈ [0, 1] and return it as [*batch_shape, 1] (a scalar or [...] or [..., 1] input)."""
     d = compact_delta(delta, batch_shape, device)
     return d if batch_shape is None else d.expand(*batch_shape, 1)
@@ -30,15 +31,12 @@ def check_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...]
 
 def compact_delta(delta: Tensor | float, batch_shape: torch.Size | tuple[int, ...] | None = None,
                   device: torch.device | str | None = None) -> Tensor:
-    """:func:`check_delta` without the final expand: Δ as [..., 1] at its own shape, which broadcasts to
+    """:func:`delta_column` without the final expand: Δ as [..., 1] at its own shape, which broadcasts to
     [*batch_shape, 1] (checked). A 0-d Δ comes back as [1], so Δ-only work runs once, not once per row."""
     d = torch.as_tensor(delta, device=device)
     if not torch.is_floating_point(d):
         d = d.float()
-    bad = ~((d >= 0) & (d <= 1))  # NaN fails both comparisons; one reduction, one host sync
-    if bad.any():
-        shown = d[bad].flatten()[:5].tolist()
-        raise ValueError(f"preference Δ must lie in [0, 1] and not be NaN, got {shown}")
+    check_delta(d)
     if batch_shape is None:
         return d if (d.dim() and d.shape[-1] == 1) else d.unsqueeze(-1)
     batch_shape = tuple(batch_shape)
@@ -74,12 +72,18 @@ def squared_distance_logits(phi: Tensor, psi: Tensor) -> Tensor:
 
 
 class Representation(nn.Module):
-    """Common interface; subclasses set the class attributes below."""
+    """Common interface; subclasses set the class attributes below.
+
+    The capabilities are what callers (training, distributed training, the planner) ask, never ``kind``,
+    which only names the representation in configs and checkpoints."""
 
     kind: str = ""
-    conditioned: bool = False
-    plans_by: str = "gauss_markov"
-    trainable: bool = True
+    conditioned: bool = False  # encode / transition depend on Δ
+    modulated: bool = False  # ψ_Δ, A_Δ are functions of Δ: futures embedded under each anchor's Δ (MoMo)
+    state_augmented: bool = False  # Δ is one more input dim: held-out states carry their own trajectory's Δ
+    plans_by: str = "gauss_markov"  # "gauss_markov" | "interpolation"
+    trained_by: str = "contrastive"  # "contrastive" (InfoNCE + norm dual on pairs) | "vip" (tuples) | "fit"
+    trainable: bool = True  # False: fitted in one step (no optimiser, no training loop)
 
     def __init__(self, cfg: ModelConfig):
         super().__init__()
@@ -99,7 +103,7 @@ class Representation(nn.Module):
     def _delta_for(self, obs: Tensor, delta: Tensor | float | None) -> Tensor:
         if delta is None:
             raise ValueError(f"{self.kind} is preference-conditioned: encode/transition need a Δ")
-        return check_delta(delta, obs.shape[:-1], obs.device).to(obs.dtype)
+        return delta_column(delta, obs.shape[:-1], obs.device).to(obs.dtype)
 
     def encode(self, obs: Tensor, delta: Tensor | float | None = None) -> Tensor:
         raise NotImplementedError
@@ -161,7 +165,7 @@ class IvIRepresentation(Representation):
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         if delta is None:
             return self.A
-        d = check_delta(delta, device=self.A.device)
+        d = delta_column(delta, device=self.A.device)
         return self.A.expand(*d.shape[:-1], self.latent_dim, self.latent_dim)
 
     def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor, group: int = 0,
@@ -177,6 +181,7 @@ class IvISARepresentation(IvIRepresentation):
 
     kind = "ivi_sa"
     conditioned = True
+    state_augmented = True
 
     @property
     def input_dim(self) -> int:
@@ -191,6 +196,7 @@ class MoMoRepresentation(Representation):
 
     kind = "momo"
     conditioned = True
+    modulated = True
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
         super().__init__(cfg)
@@ -237,7 +243,7 @@ class MoMoRepresentation(Representation):
     def transition(self, delta: Tensor | float | None = None) -> Tensor:
         if delta is None:
             raise ValueError("momo is preference-conditioned: transition needs a Δ")
-        d = check_delta(delta, device=self.lowrank.A0.device).to(self.lowrank.A0.dtype)
+        d = delta_column(delta, device=self.lowrank.A0.device).to(self.lowrank.A0.dtype)
         return self.lowrank(self.embedding(d))
 
     def contrastive_logits(self, anchor: Tensor, future: Tensor, delta: Tensor,
@@ -273,7 +279,9 @@ class VIPSARepresentation(Representation):
 
     kind = "vip_sa"
     conditioned = True
+    state_augmented = True
     plans_by = "interpolation"
+    trained_by = "vip"
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
         super().__init__(cfg)
@@ -287,7 +295,7 @@ class VIPSARepresentation(Representation):
         eye = torch.eye(self.latent_dim, device=self.encoder.output.weight.device)
         if delta is None:
             return eye
-        return eye.expand(*check_delta(delta).shape[:-1], self.latent_dim, self.latent_dim)
+        return eye.expand(*delta_column(delta).shape[:-1], self.latent_dim, self.latent_dim)
 
 
 class PCASARepresentation(Representation):
@@ -295,7 +303,9 @@ class PCASARepresentation(Representation):
 
     kind = "pca_sa"
     conditioned = True
+    state_augmented = True
     plans_by = "interpolation"
+    trained_by = "fit"
     trainable = False
 
     def __init__(self, cfg: ModelConfig, device: torch.device | str | None = None):
@@ -329,13 +339,20 @@ class PCASARepresentation(Representation):
         eye = torch.eye(self.latent_dim, device=self.mean.device)
         if delta is None:
             return eye
-        return eye.expand(*check_delta(delta).shape[:-1], self.latent_dim, self.latent_dim)
+        return eye.expand(*delta_column(delta).shape[:-1], self.latent_dim, self.latent_dim)
 
 
 REPRESENTATIONS: dict[str, type[Representation]] = {
     cls.kind: cls for cls in (MoMoRepresentation, IvIRepresentation, IvISARepresentation,
                               PCASARepresentation, VIPSARepresentation)
 }
+
+
+def representation_class(kind: str) -> type[Representation]:
+    """The class named ``kind``, to ask its capabilities (``conditioned``, ``trained_by`` ...) unbuilt."""
+    if kind not in REPRESENTATIONS:
+        raise ValueError(f"model.kind must be one of {tuple(REPRESENTATIONS)}, got {kind!r}")
+    return REPRESENTATIONS[kind]
 
 
 def make_representation(cfg: ModelConfig, device: torch.device | str | None = "cpu") -> Representation:

@@ -20,8 +20,9 @@ from momo_rl.planning.gauss_markov import (
     gauss_markov_waypoints,
     information_vector,
 )
-from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_delta, check_positions
+from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_positions
 from momo_rl.planning.refine import Demonstrations, PlanRepair, RefineConfig, RefinedPlans, refine_plans
+from momo_rl.preference import check_delta
 
 __all__ = [
     "DeltaGridIndex",

@@ -28,6 +28,7 @@ from scipy.spatial import cKDTree
 from torch import Tensor
 
 from momo_rl.planning.cache import LRUCache
+from momo_rl.preference import delta_key
 
 # Elements of one [queries, support] distance block; 2**24 float32 = 64 MiB.
 DEFAULT_CHUNK_ELEMENTS = 2**24
@@ -195,11 +196,11 @@ class SupportEmbeddings:
         self._cache.clear()
 
     def cached(self, delta: float | None) -> bool:
-        return _key(delta) in self._cache
+        return delta_key(delta) in self._cache
 
     def get(self, delta: float | None) -> SupportIndex:
         """The search index over the support's embeddings under ``delta`` (None: Δ-independent)."""
-        key = _key(delta)
+        key = delta_key(delta)
         return self._cache.get_or_make(key, lambda: self._index(key))
 
     def _index(self, key: float | None) -> SupportIndex:
@@ -217,16 +218,6 @@ class SupportEmbeddings:
                 chunks.append(self.embed(obs, delta))
             emb = chunks[0] if len(chunks) == 1 else torch.cat(chunks)  # one chunk: keep its layout
         return SupportIndex(emb, self.backend, self.chunk_elements)
-
-
-def _key(delta: float | None) -> float | None:
-    if delta is None:
-        return None
-    value = float(delta)
-    if math.isnan(value) or not 0.0 <= value <= 1.0:
-        raise ValueError(f"preference delta must be in [0, 1], got {value}")
-    # Round to float32 so that 0.3 given as a Python float and as a float32 tensor share one entry.
-    return float(np.float32(value))
 
 
 # -- approximate decoding at scale: a grid of Δ values, candidates, exact ψ_Δ on the candidates only -------
@@ -423,7 +414,7 @@ class DeltaGridIndex:
             with torch.no_grad():
                 return self.encoder_at(g)(sample).double()
 
-        at = {g: embed(g) for g in (_key(v) for v in np.linspace(0.0, 1.0, cfg.grid_size))}
+        at = {g: embed(g) for g in (delta_key(v) for v in np.linspace(0.0, 1.0, cfg.grid_size))}
         limit = cfg.refine_tolerance * self.nn_scale
         heap: list[tuple[float, float, float]] = []
 
@@ -436,7 +427,7 @@ class DeltaGridIndex:
             push(a, b)
         while heap and len(at) < cfg.max_grid_size and -heap[0][0] > limit:
             _, a, b = heapq.heappop(heap)
-            mid = _key((a + b) / 2)
+            mid = delta_key((a + b) / 2)
             at[mid] = embed(mid)
             push(a, mid)
             push(mid, b)
@@ -467,7 +458,7 @@ class DeltaGridIndex:
         if isinstance(k, bool) or not isinstance(k, int) or not 1 <= k <= len(self):
             raise ValueError(f"k must be an int in [1, {len(self)}] (the support size), got {k!r}")
         flat = latents.reshape(-1, d)
-        key = _key(delta)
+        key = delta_key(delta)
         with torch.no_grad():
             point, *mapping = self._alignments.get_or_make(key, lambda: self._alignment(key, encoder))
             queries = flat if not mapping else ((flat.double() - mapping[0]) @ mapping[1]).to(flat.dtype)

@@ -40,23 +40,11 @@ from momo_rl.planning.decoding import (
 )
 from momo_rl.planning.gauss_markov import apply_operator, gauss_markov_operator
 from momo_rl.planning.viterbi import planner_viterbi_rows
+from momo_rl.preference import check_delta, delta_key
 
-SA_KINDS = frozenset({"ivi_sa", "pca_sa", "vip_sa"})
 PLANS_BY = ("gauss_markov", "interpolation")
-REPRESENTATION_ATTRIBUTES = ("kind", "obs_dim", "latent_dim", "norm_target", "conditioned", "plans_by")
-
-
-def check_delta(delta: Tensor | float | Sequence[float], name: str = "preference") -> Tensor:
-    """Raise ``ValueError`` naming the first Δ that is NaN or outside [0, 1]; return it as a tensor."""
-    t = torch.as_tensor(delta)
-    if t.numel() == 0:
-        return t
-    tf = t.detach().to("cpu", torch.float64)
-    bad = torch.isnan(tf) | (tf < 0) | (tf > 1)
-    if bool(bad.any()):
-        value = tf[bad].flatten()[0].item()
-        raise ValueError(f"{name} delta must be in [0, 1] (and not NaN), got {value}")
-    return t
+REPRESENTATION_ATTRIBUTES = ("kind", "obs_dim", "latent_dim", "norm_target", "conditioned", "state_augmented",
+                             "plans_by")
 
 
 def check_positions(xy: np.ndarray, grid_map: Any, what: str) -> None:
@@ -153,7 +141,7 @@ class LatentPlanner(nn.Module):
                 f"support_delta must have shape [{support_obs.shape[0]}] or [{support_obs.shape[0]}, 1], "
                 f"got {tuple(support_delta.shape)}"
             )
-        check_delta(support_delta, "support")
+        check_delta(support_delta, "support delta")
         if isinstance(knn, bool) or not isinstance(knn, int) or not 1 <= knn <= support_obs.shape[0]:
             raise ValueError(f"knn must be an int in [1, {support_obs.shape[0]}], got {knn!r}")
         if device is None:
@@ -179,7 +167,8 @@ class LatentPlanner(nn.Module):
     # -- which embedding each kind uses ------------------------------------------------------------
     @property
     def state_augmented(self) -> bool:
-        return self.representation.kind in SA_KINDS
+        """True for the -SA baselines: the held-out set is embedded with each state's own Δ."""
+        return bool(self.representation.state_augmented)
 
     @property
     def decodes_under_query_delta(self) -> bool:
@@ -199,7 +188,7 @@ class LatentPlanner(nn.Module):
 
     def _make_grid_index(self) -> DeltaGridIndex:
         # grid values' encoders are made, not cached: they would push queried Δ out of the LRU
-        return DeltaGridIndex(lambda g: self._make_encoder(float(np.float32(g))), self.support_obs,
+        return DeltaGridIndex(lambda g: self._make_encoder(delta_key(g)), self.support_obs,
                               self.index_config)
 
     def build_index(self) -> DeltaGridIndex:
@@ -225,7 +214,7 @@ class LatentPlanner(nn.Module):
     def encoder_at(self, delta: float) -> Callable[[Tensor], Tensor]:
         """ψ_Δ at the queried Δ (``representation.encoder_at``, cached per Δ): it embeds the held-out set
         and every query's endpoints, so the condition networks run once per Δ, not once per call."""
-        key = float(np.float32(delta))
+        key = delta_key(delta)
         return self._encoders.get_or_make(key, lambda: self._make_encoder(key))
 
     def _make_encoder(self, key: float) -> Callable[[Tensor], Tensor]:
@@ -266,7 +255,7 @@ class LatentPlanner(nn.Module):
         P_k = (1 − k/(n+1)) I, Q_k = k/(n+1) I.
         """
         rep = self.representation
-        key = float(np.float32(delta)) if (rep.conditioned and delta is not None) else None
+        key = delta_key(delta) if rep.conditioned else None
         n = self.n_waypoints if n is None else _check_waypoints(n)
         return self._operators.get_or_make((key, n), lambda: self._make_operator(key, n))
 
