@@ -176,5 +176,9 @@ def route_summary(labels: np.ndarray, deltas: list[float]) -> dict[str, Any]:
         "risky_route_frac": {f"{d:.6g}": by_delta[f"{d:.6g}"]["risky"] for d in deltas},
         "other_route_frac": {f"{d:.6g}": by_delta[f"{d:.6g}"]["other"] for d in deltas},
         "route_change_frac": float((labels[:, lo] != labels[:, hi]).mean()),
+        "route_by_query": {
+            f"{deltas[lo]:.6g}": labels[:, lo].tolist(),
+            f"{deltas[hi]:.6g}": labels[:, hi].tolist(),
+        },
         "safe_to_risky_frac": float(((labels[:, lo] == "safe") & (labels[:, hi] == "risky")).mean()),
     }
