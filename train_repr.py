@@ -26,6 +26,7 @@ import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -53,7 +54,7 @@ from momo_rl.data.dataset import OfflineDataset, load_dataset
 from momo_rl.data.sampler import PairSampler, VIPSampler
 from momo_rl.envs.base import spec_of_dataset
 from momo_rl.io import atomic_write_json, check_output_path, hold_lock, remove_temporaries
-from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation
+from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation, representation_class
 from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
 from momo_rl.runs import (
     MetricsLog,
@@ -152,18 +153,19 @@ def prepare_run_dir(run_dir: Path, cfg: Config) -> Path | None:
 def check_batch_fits(cfg: Config, dataset: OfflineDataset) -> None:
     """Refuse, before any directory is made, a batch the data cannot fill or the memory cannot hold."""
     n, kind = len(dataset), cfg.model.kind
-    anchors = n if cfg.include_zero or kind == "vip_sa" else n - dataset.num_trajectories
+    rep = representation_class(kind)
+    anchors = n if cfg.include_zero or rep.trained_by == "vip" else n - dataset.num_trajectories
     if cfg.batch_size > anchors:
         raise ConfigError(f"batch_size={cfg.batch_size} exceeds the {anchors} anchor transitions of "
                           f"{cfg.dataset} (set batch_size <= {anchors})")
     group = cfg.loss.negatives_group or cfg.batch_size
-    if kind == "momo":  # every future is encoded under every anchor's Δ: B·K encoder passes kept for backward
+    if rep.trained_by != "contrastive":
+        return
+    if rep.modulated:  # every future is encoded under every anchor's Δ: B·K encoder passes kept for backward
         per_pair = 4 * (cfg.model.width * (2 * cfg.model.n_blocks + 2) + 4 * cfg.model.latent_dim)
         per_pair //= 2 if cfg.loss.bf16 else 1
-    elif kind in ("ivi", "ivi_sa"):
-        per_pair = 4 * 6  # the B×K logits, their softmaxes and gradients (row and column)
     else:
-        return
+        per_pair = 4 * 6  # the B×K logits, their softmaxes and gradients (row and column)
     check_memory(cfg.batch_size * group * per_pair, cfg.device,
                  f"the {cfg.batch_size}×{group} pairs of the {kind} loss", "batch_size")
 
@@ -248,167 +250,219 @@ class StopRequest:
             signal.signal(sig, handler)
 
 
+def start_process(cfg: Config) -> tuple[distributed.DistributedContext | None, torch.device]:
+    """Torch settings, the distributed job when launched by torchrun (WORLD_SIZE > 1: this rank trains its
+    share of each global batch, momo_rl.distributed) and the device; then the seeds."""
+    configure_torch(cfg.threads, cfg.flush_denormal)
+    device = torch.device(cfg.device)
+    dist_ctx = distributed.setup(cfg.device)
+    if dist_ctx is not None:
+        distributed.check_supported(cfg.model.kind, cfg.batch_size, dist_ctx.world_size)
+        device = dist_ctx.device
+    seed_everything(cfg.seed)
+    return dist_ctx, device
+
+
+def open_run_dir(cfg: Config, run_dir: Path, dist_ctx: distributed.DistributedContext | None) -> Path | None:
+    """Rank 0 prepares the run directory and writes config.json; every rank gets the checkpoint to resume
+    from (None: start fresh), the other ranks once rank 0's directory is ready."""
+    is_main = dist_ctx is None or dist_ctx.is_main
+    resume_from = prepare_run_dir(run_dir, cfg) if is_main else None
+    if is_main:
+        atomic_write_json(run_dir / "config.json", to_dict(cfg))
+    if dist_ctx is not None:
+        resume_from = dist_ctx.broadcast_object(resume_from)
+    return resume_from
+
+
+class Training:
+    """One run's live state (model, norm dual, optimiser, sampler) and how it saves, resumes and trains.
+
+    What the loop does depends on the representation's ``trained_by``: InfoNCE with the norm constraint's
+    dual on discounted-future pairs, VIP on (o_0, o, o', g) tuples, or a single fit (PCA-SA)."""
+
+    def __init__(self, cfg: Config, dataset: OfflineDataset, run_dir: Path, device: torch.device,
+                 dist_ctx: distributed.DistributedContext | None) -> None:
+        self.cfg, self.dataset, self.run_dir, self.device = cfg, dataset, run_dir, device
+        self.dist_ctx = dist_ctx
+        self.is_main = dist_ctx is None or dist_ctx.is_main
+        self.config_dict = to_dict(cfg)
+        self.model = make_representation(cfg.model, device=device)
+        self.dual = NormConstraint(cfg.model.norm_target, cfg.loss.dual_init, device=device)
+        self.uses_dual = self.model.trained_by == "contrastive"  # InfoNCE with the norm constraint's dual
+        self.vip = self.model.trained_by == "vip"
+        self.groups = [{"params": list(self.model.parameters())}]
+        if self.uses_dual:
+            self.groups.append({"params": list(self.dual.parameters()), "lr": cfg.loss.dual_lr or cfg.lr})
+        # fused Adam on CUDA: one kernel for the update instead of one per parameter group and op
+        self.optimizer = (torch.optim.Adam(self.groups, lr=cfg.lr, fused=device.type == "cuda")
+                          if self.model.trainable else None)
+        dual_clipped = list(self.dual.parameters()) if cfg.clip_dual and self.uses_dual else []
+        self.clipped = list(self.model.parameters()) + dual_clipped
+        self.grad_params = [p for g in self.groups for p in g["params"]]
+        if self.vip:
+            self.sampler = VIPSampler(dataset, cfg.batch_size, device, cfg.seed)
+        else:
+            self.sampler = PairSampler(dataset, cfg.batch_size, cfg.gamma, cfg.max_horizon, cfg.include_zero,
+                                       device, seed=cfg.seed)
+        self.generators = {"sampler": self.sampler.generator}
+        # the environment the data comes from: evaluate accepts this checkpoint on any dataset of it
+        self.env_identity = dataset_env(dataset.meta, cfg.model.obs_dim)
+        self.step = 0
+
+    # -- checkpoints ------------------------------------------------------------------------------------
+
+    def save(self, step: int) -> Path | None:
+        if not self.is_main:  # one writer: every rank holds the same weights
+            return None
+        optimizer = {"optimizer": self.optimizer} if self.optimizer else {}
+        path = save_checkpoint(
+            checkpoint_path(self.run_dir, step), kind=REPRESENTATION_KIND, step=step, config=self.config_dict,
+            state={"model": self.model, "dual": self.dual, **optimizer},
+            rng=capture_rng_state(self.generators), dataset_hash=self.dataset.content_hash,
+            scaler=self.dataset.scaler.state_dict(),
+            extra={"obs_dim": self.cfg.model.obs_dim, DATASET_ENV: self.env_identity},
+        )
+        prune_checkpoints(self.run_dir, self.cfg.keep_checkpoints)
+        return path
+
+    def resume(self, path: Path) -> None:
+        ckpt = load_checkpoint(path, map_location=self.device)
+        if "exported_from" in ckpt.extra:
+            raise CheckpointError(f"{path} is a weights-only export (no optimizer or RNG state): "
+                                  "it loads for planning but cannot resume training")
+        ckpt.config.get("model", {}).setdefault("repr_index", [])  # older runs: the encoder saw every dim
+        check_compatible(ckpt, config=self.config_dict, dataset_hash=self.dataset.content_hash,
+                         kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
+        self.model.load_state_dict(ckpt.state["model"])
+        self.dual.load_state_dict(ckpt.state["dual"])
+        if self.optimizer is not None:
+            self.optimizer.load_state_dict(ckpt.state["optimizer"])
+        restore_rng_state(ckpt.rng, self.generators)
+        self.step = ckpt.step
+        print(f"resuming {self.run_dir} from step {self.step}")
+
+    def fit(self, fresh: bool) -> Path:
+        """PCA-SA has no training loop: one SVD, one checkpoint."""
+        cfg = self.cfg
+        if fresh:
+            fit_pca(self.model, self.dataset, cfg.pca_samples, cfg.seed)
+            self.save(0)
+        print(f"fitted {cfg.model.kind} on {min(cfg.pca_samples, len(self.dataset))} rows → {self.run_dir}")
+        return self.run_dir
+
+    # -- training ---------------------------------------------------------------------------------------
+
+    def loss_fn(self, batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(objective to minimise, logged [loss, accuracy, l2]); the dual term stays out of the log."""
+        model, loss_cfg = self.model, self.cfg.loss
+        if self.vip:
+            loss, _ = vip_loss(model, batch["first"], batch["obs"], batch["next_obs"], batch["goal"],
+                               batch["delta"], loss_cfg.vip_gamma, loss_cfg.vip_eps)
+            l2 = model.encode(batch["obs"], batch["delta"]).detach().pow(2).mean()
+            return loss, torch.stack([loss.detach(), loss.new_zeros(()), l2])
+        loss, metrics, l2 = contrastive_loss(model, batch["anchor"], batch["future"], batch["delta"],
+                                             loss_cfg.convention, loss_cfg.negatives_group, loss_cfg.bf16)
+        return loss + self.dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
+
+    def objective(self) -> Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]:
+        """The per-step loss function: this rank's share under torchrun, compiled with ``compile=true``."""
+        loss_fn = self.loss_fn
+        if self.dist_ctx is not None:
+            self.dist_ctx.broadcast_parameters([self.model, self.dual])  # identical starting points
+            loss_fn = distributed.objective_fn(self.model, self.dual, self.dist_ctx, self.cfg.loss)
+        return torch.compile(loss_fn, mode=self.cfg.compile_mode) if self.cfg.compile else loss_fn
+
+    def update(self, step_loss: Callable, stop: StopRequest) -> torch.Tensor:
+        """One optimiser step on a fresh batch; returns the logged [loss, accuracy, l2]."""
+        objective, logged = step_loss(self.sampler.sample())
+        self.optimizer.zero_grad(set_to_none=True)
+        objective.backward()
+        if self.dist_ctx is not None:  # summed over ranks: one process's gradient; any rank's stop stops all
+            stop.requested = self.dist_ctx.all_reduce_gradients(self.grad_params, stop.requested)
+        if self.cfg.grad_clip > 0:
+            torch.nn.utils.clip_grad_norm_(self.clipped, self.cfg.grad_clip)
+        self.optimizer.step()
+        self.step += 1
+        return logged
+
+    def metrics_row(self, mean: list[float], window_steps: int, window_s: float, elapsed_s: float
+                    ) -> dict[str, object]:
+        return {"step": self.step, "loss": mean[0], "l2": mean[2],
+                "accuracy": mean[1] if not self.vip else "",
+                "multiplier": float(self.dual.multiplier) if self.uses_dual else "",
+                "steps_per_s": window_steps / window_s, "elapsed_s": elapsed_s}
+
+    def loop(self, step_loss: Callable, log: MetricsLog, stop_after: int | None) -> bool:
+        """Train up to ``cfg.steps``; False when a stop request or ``stop_after`` ended it early."""
+        cfg = self.cfg
+        self.model.train()
+        sums = torch.zeros(3, device=self.device)  # loss, accuracy, l2 summed over the logging window
+        window_start, window_steps, t0 = time.perf_counter(), 0, time.perf_counter()
+        bar = tqdm(total=cfg.steps, initial=self.step, disable=not (cfg.progress and self.is_main),
+                   desc=f"{cfg.model.kind}", dynamic_ncols=True)
+        steps_this_call = 0
+        with StopRequest() as stop:
+            while self.step < cfg.steps:
+                sums += self.update(step_loss, stop)
+                steps_this_call += 1
+                window_steps += 1
+                if self.step % cfg.log_every == 0 or self.step == cfg.steps:
+                    now = time.perf_counter()
+                    mean = (sums / window_steps).tolist()
+                    row = self.metrics_row(mean, window_steps, now - window_start, now - t0)
+                    log(row)
+                    bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
+                                    sps=f"{row['steps_per_s']:.1f}")
+                    sums.zero_()
+                    window_start, window_steps = now, 0
+                bar.update(1)
+                if self.step % cfg.checkpoint_every == 0 and self.step < cfg.steps:
+                    self.save(self.step)
+                if stop.requested:
+                    self.save(self.step)
+                    print(f"\nstopped at step {self.step}; checkpoint saved, continue with resume=true")
+                if stop.requested or (stop_after is not None and steps_this_call >= stop_after):
+                    bar.close()
+                    return False
+        bar.close()
+        return True
+
+    def train(self, stop_after: int | None) -> Path:
+        step_loss = self.objective()
+        log = open_metrics(self.cfg, self.run_dir, self.step, self.is_main)
+        finished = self.loop(step_loss, log, stop_after)
+        log.close(finish_wandb=False)
+        if not finished:
+            distributed.teardown(self.dist_ctx)
+            return self.run_dir
+        if latest_checkpoint(self.run_dir) != checkpoint_path(self.run_dir, self.step):
+            self.save(self.step)
+        if log.wandb is not None:
+            log.wandb.finish()
+        distributed.teardown(self.dist_ctx)
+        if self.is_main:
+            print(f"trained {self.cfg.model.kind} for {self.step} steps → {self.run_dir}")
+        return self.run_dir
+
+
 @_one_writer
 def main(cfg: Config, stop_after: int | None = None) -> Path:
     """Train and return the run directory. ``stop_after`` ends this call after that many steps without a
     final checkpoint, as if the process had been killed (used by the resume test)."""
     cfg.validate()
-    configure_torch(cfg.threads, cfg.flush_denormal)
-    device = torch.device(cfg.device)
-    # launched by torchrun (WORLD_SIZE > 1): this rank's share of each global batch (momo_rl.distributed)
-    dist_ctx = distributed.setup(cfg.device)
-    if dist_ctx is not None:
-        distributed.check_supported(cfg.model.kind, cfg.batch_size, dist_ctx.world_size)
-        device = dist_ctx.device
-    is_main = dist_ctx is None or dist_ctx.is_main
-    seed_everything(cfg.seed)
-
-    # ---- data
+    dist_ctx, device = start_process(cfg)
     dataset = load_dataset(cfg.dataset, "train", verify=cfg.verify_dataset)
     check_batch_fits(cfg, dataset)
     cfg = with_dataset_inputs(cfg, dataset)
-    obs_dim = cfg.model.obs_dim
     run_dir = resolve_run_dir(cfg)
-    resume_from = prepare_run_dir(run_dir, cfg) if is_main else None
-    config_dict = to_dict(cfg)
-    if is_main:
-        atomic_write_json(run_dir / "config.json", config_dict)
-    if dist_ctx is not None:  # the other ranks resume from what rank 0 found, once its directory is ready
-        resume_from = dist_ctx.broadcast_object(resume_from)
-
-    # ---- model, norm dual, optimiser
-    model = make_representation(cfg.model, device=device)
-    dual = NormConstraint(cfg.model.norm_target, cfg.loss.dual_init, device=device)
-    kind = cfg.model.kind
-    uses_dual = kind in ("momo", "ivi", "ivi_sa")
-    groups = [{"params": list(model.parameters())}]
-    if uses_dual:
-        groups.append({"params": list(dual.parameters()), "lr": cfg.loss.dual_lr or cfg.lr})
-    # fused Adam on CUDA: one kernel for the update instead of one per parameter group and op
-    optimizer = torch.optim.Adam(groups, lr=cfg.lr, fused=device.type == "cuda") if model.trainable else None
-    clipped = list(model.parameters()) + (list(dual.parameters()) if cfg.clip_dual and uses_dual else [])
-    if kind == "vip_sa":
-        sampler = VIPSampler(dataset, cfg.batch_size, device, cfg.seed)
-    else:
-        sampler = PairSampler(dataset, cfg.batch_size, cfg.gamma, cfg.max_horizon, cfg.include_zero, device,
-                              seed=cfg.seed)
-    generators = {"sampler": sampler.generator}
-    # the environment the data comes from: evaluate accepts this checkpoint on any dataset of it
-    env_identity = dataset_env(dataset.meta, obs_dim)
-
-    def save(step: int) -> Path | None:
-        if not is_main:  # one writer: every rank holds the same weights
-            return None
-        path = save_checkpoint(
-            checkpoint_path(run_dir, step), kind=REPRESENTATION_KIND, step=step, config=config_dict,
-            state={"model": model, "dual": dual, **({"optimizer": optimizer} if optimizer else {})},
-            rng=capture_rng_state(generators), dataset_hash=dataset.content_hash,
-            scaler=dataset.scaler.state_dict(), extra={"obs_dim": obs_dim, DATASET_ENV: env_identity},
-        )
-        prune_checkpoints(run_dir, cfg.keep_checkpoints)
-        return path
-
-    step = 0
+    resume_from = open_run_dir(cfg, run_dir, dist_ctx)
+    training = Training(cfg, dataset, run_dir, device, dist_ctx)
     if resume_from is not None:
-        ckpt = load_checkpoint(resume_from, map_location=device)
-        if "exported_from" in ckpt.extra:
-            raise CheckpointError(f"{resume_from} is a weights-only export (no optimizer or RNG state): "
-                                  "it loads for planning but cannot resume training")
-        ckpt.config.get("model", {}).setdefault("repr_index", [])  # older runs: the encoder saw every dim
-        check_compatible(ckpt, config=config_dict, dataset_hash=dataset.content_hash,
-                         kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
-        model.load_state_dict(ckpt.state["model"])
-        dual.load_state_dict(ckpt.state["dual"])
-        if optimizer is not None:
-            optimizer.load_state_dict(ckpt.state["optimizer"])
-        restore_rng_state(ckpt.rng, generators)
-        step = ckpt.step
-        print(f"resuming {run_dir} from step {step}")
-
-    # ---- PCA-SA has no training loop: one SVD, one checkpoint
-    if not model.trainable:
-        if resume_from is None:
-            fit_pca(model, dataset, cfg.pca_samples, cfg.seed)
-            save(0)
-        print(f"fitted {kind} on {min(cfg.pca_samples, len(dataset))} rows → {run_dir}")
-        return run_dir
-
-    def loss_fn(batch: dict[str, torch.Tensor]) -> tuple[torch.Tensor, torch.Tensor]:
-        """(objective to minimise, logged [loss, accuracy, l2]); the dual term stays out of the log."""
-        if kind == "vip_sa":
-            loss, _ = vip_loss(model, batch["first"], batch["obs"], batch["next_obs"], batch["goal"],
-                               batch["delta"], cfg.loss.vip_gamma, cfg.loss.vip_eps)
-            l2 = model.encode(batch["obs"], batch["delta"]).detach().pow(2).mean()
-            return loss, torch.stack([loss.detach(), loss.new_zeros(()), l2])
-        loss, metrics, l2 = contrastive_loss(model, batch["anchor"], batch["future"], batch["delta"],
-                                             cfg.loss.convention, cfg.loss.negatives_group, cfg.loss.bf16)
-        return loss + dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
-
-    if dist_ctx is not None:
-        dist_ctx.broadcast_parameters([model, dual])  # identical starting points on every rank
-        loss_fn = distributed.objective_fn(model, dual, dist_ctx, cfg.loss)  # this rank's share
-    grad_params = [p for g in groups for p in g["params"]]
-    step_loss = torch.compile(loss_fn, mode=cfg.compile_mode) if cfg.compile else loss_fn
-    log = open_metrics(cfg, run_dir, step, is_main)
-
-    # ---- training loop
-    model.train()
-    sums = torch.zeros(3, device=device)  # loss, accuracy, l2 summed over the logging window
-    window_start, window_steps, t0 = time.perf_counter(), 0, time.perf_counter()
-    bar = tqdm(total=cfg.steps, initial=step, disable=not (cfg.progress and is_main), desc=f"{kind}",
-               dynamic_ncols=True)
-    steps_this_call = 0
-    with StopRequest() as stop:
-        while step < cfg.steps:
-            batch = sampler.sample()
-            objective, logged = step_loss(batch)
-            optimizer.zero_grad(set_to_none=True)
-            objective.backward()
-            if dist_ctx is not None:  # summed over ranks: one process's gradient; any rank's stop stops all
-                stop.requested = dist_ctx.all_reduce_gradients(grad_params, stop.requested)
-            if cfg.grad_clip > 0:
-                torch.nn.utils.clip_grad_norm_(clipped, cfg.grad_clip)
-            optimizer.step()
-            step += 1
-            steps_this_call += 1
-            window_steps += 1
-            sums += logged
-
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                now = time.perf_counter()
-                mean = (sums / window_steps).tolist()
-                row = {"step": step, "loss": mean[0], "l2": mean[2],
-                       "accuracy": mean[1] if kind != "vip_sa" else "",
-                       "multiplier": float(dual.multiplier) if uses_dual else "",
-                       "steps_per_s": window_steps / (now - window_start), "elapsed_s": now - t0}
-                log(row)
-                bar.set_postfix(loss=f"{mean[0]:.3f}", acc=f"{mean[1]:.2f}", l2=f"{mean[2]:.2f}",
-                                sps=f"{row['steps_per_s']:.1f}")
-                sums.zero_()
-                window_start, window_steps = now, 0
-            bar.update(1)
-            if step % cfg.checkpoint_every == 0 and step < cfg.steps:
-                save(step)
-            if stop.requested:
-                save(step)
-                print(f"\nstopped at step {step}; checkpoint saved, continue with resume=true")
-            if stop.requested or (stop_after is not None and steps_this_call >= stop_after):
-                bar.close()
-                log.close(finish_wandb=False)
-                distributed.teardown(dist_ctx)
-                return run_dir
-
-    bar.close()
-    log.close(finish_wandb=False)
-    if latest_checkpoint(run_dir) != checkpoint_path(run_dir, step):
-        save(step)
-    if log.wandb is not None:
-        log.wandb.finish()
-    distributed.teardown(dist_ctx)
-    if is_main:
-        print(f"trained {kind} for {step} steps → {run_dir}")
-    return run_dir
-
+        training.resume(resume_from)
+    if not training.model.trainable:
+        return training.fit(fresh=resume_from is None)
+    return training.train(stop_after)
 
 if __name__ == "__main__":
     sys.exit(run_cli(lambda argv: main(parse_config(Config, argv))))
