@@ -32,13 +32,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import torch
 
-from momo_rl.checkpoint import CheckpointError, check_dataset_env
-from momo_rl.checkpoint import map_name as _normalise_map
+# torch, the checkpoint loader and the simulator are imported where they are used, so that a bad flag is
+# answered before seconds of imports
 from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
 from momo_rl.preference import check_delta
-from momo_rl.runs import describe_machine
+from momo_rl.runs import configure_torch, describe_machine
 
 DEFAULT_RANGE_POINTS = 11
 PROGRAM = "evaluate"  # the name in the output folder's ownership marker
@@ -175,8 +174,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
-    from momo_rl.evaluation.rollouts import RolloutConfig  # light: torch + torchrl, no simulator
-
     g = parser.add_argument_group("closed loop (--closed-loop)")
     g.add_argument("--tracker", action="append", default=[], metavar="[NAME=]PATH",
                    help="SAC tracker checkpoint (train_tracker.py run dir or tracker.pt); repeatable. "
@@ -193,9 +190,9 @@ def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
         ("--max-steps", int, "step budget per rollout"),
         ("--lookahead", float, "metres: feed the tracker a carrot at most this far towards its waypoint"),
     )
-    for flag, kind, help_text in numeric:  # each flag's dest is the RolloutConfig field it sets
-        g.add_argument(flag, type=kind, default=getattr(RolloutConfig, flag[2:].replace("-", "_")),
-                       help=help_text)
+    for flag, kind, help_text in numeric:  # each flag's dest is the RolloutConfig field it sets; None
+        g.add_argument(flag, type=kind, default=None,  # keeps RolloutConfig's default (no torch import here)
+                       help=f"{help_text} (default: RolloutConfig's)")
 
 
 def closed_loop_config(args: argparse.Namespace, alpha: float) -> Any:
@@ -203,9 +200,9 @@ def closed_loop_config(args: argparse.Namespace, alpha: float) -> Any:
     from momo_rl.evaluation.closed_loop import ClosedLoopConfig
     from momo_rl.evaluation.rollouts import RolloutConfig
 
-    rollout = RolloutConfig(switch_radius=args.switch_radius, waypoint_steps=args.waypoint_steps,
-                            goal_radius=args.goal_radius, max_steps=args.max_steps, lookahead=args.lookahead,
-                            alpha=alpha)
+    names = ("switch_radius", "waypoint_steps", "goal_radius", "max_steps", "lookahead")
+    given = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
+    rollout = RolloutConfig(**given, alpha=alpha)
     cfg = ClosedLoopConfig(
         trackers=list(args.tracker), layers=tuple(x.strip() for x in args.layers.split(",") if x.strip()),
         methods=tuple(x.strip() for x in args.closed_loop_methods.split(",") if x.strip()), rollout=rollout,
@@ -243,6 +240,8 @@ def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], so
     """``momo_rl.checkpoint.check_dataset_env`` as an ``EvaluationError``: a checkpoint fits any dataset of
     its training environment (same env id, map, observation size), other data of it only warns; older
     checkpoints without that record keep the fallback by recorded names (see there)."""
+    from momo_rl.checkpoint import CheckpointError, check_dataset_env
+
     try:
         return check_dataset_env(ckpt, dataset_meta, source, obs_dim)
     except CheckpointError as e:
@@ -250,7 +249,7 @@ def check_checkpoint_matches_dataset(ckpt: Any, dataset_meta: dict[str, Any], so
 
 
 def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, Any]]:
-    from momo_rl.checkpoint import load_checkpoint, load_representation
+    from momo_rl.checkpoint import CheckpointError, load_checkpoint, load_representation
 
     try:
         ckpt = load_checkpoint(path, map_location=device)
@@ -316,17 +315,12 @@ def environment_spec(args: argparse.Namespace, dataset: Any) -> Any:
     return None if isinstance(spec.world, GridMap) else spec
 
 
-def _validate_args(args: argparse.Namespace) -> None:
+def validate_args(args: argparse.Namespace) -> None:
+    """Every check that needs no heavy import: run before torch and the data are loaded."""
     if not (args.checkpoint or args.checkpoints or args.ivi):
         raise EvaluationError(
             "give at least one checkpoint: --checkpoint PATH, --checkpoints NAME=PATH or --ivi PATH"
         )
-    try:
-        device = torch.device(args.device)
-    except RuntimeError as e:
-        raise EvaluationError(f"--device {args.device!r}: {e}") from None
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise EvaluationError(f"--device {args.device}: CUDA is not available on this machine")
     if args.max_support is not None and args.max_support < 1:
         raise EvaluationError(f"--max-support must be >= 1, got {args.max_support}")
     for name in ("queries", "waypoints", "knn", "bootstrap"):
@@ -334,23 +328,36 @@ def _validate_args(args: argparse.Namespace) -> None:
             raise EvaluationError(f"--{name} must be >= 1, got {getattr(args, name)}")
     if args.plot_queries < 0:
         raise EvaluationError(f"--plot-queries must be >= 0, got {args.plot_queries}")
+    if args.map is not None and not Path(args.map).suffix and Path(args.map).is_dir():
+        raise EvaluationError(f"--map {args.map} is a directory; give a map name or a map YAML file")
+    parse_deltas(args.delta)
+    parse_named(args.checkpoints)
     # refused before any work: `.`, a file, an existing folder without --overwrite, and a folder that
     # holds anything evaluate did not write (its marker lists what it wrote)
     check_overwrite(args.out, args.overwrite, PROGRAM, legacy=("metrics.json",))
 
 
+def _check_device(name: str) -> None:
+    import torch
+
+    try:
+        device = torch.device(name)
+    except RuntimeError as e:
+        raise EvaluationError(f"--device {name!r}: {e}") from None
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise EvaluationError(f"--device {name}: CUDA is not available on this machine")
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The whole command; raises ``EvaluationError`` (or the loaders' errors) on bad input."""
     from momo_rl.data.dataset import DatasetError, load_dataset
-    from momo_rl.envs.maps import load_map
     from momo_rl.evaluation.open_loop import OpenLoopSetup, evaluate_open_loop, table
     from momo_rl.evaluation.queries import sample_queries
 
-    _validate_args(args)
+    validate_args(args)
+    _check_device(args.device)
     deltas = parse_deltas(args.delta)
-    if args.threads:
-        torch.set_num_threads(args.threads)
-    torch.set_flush_denormal(True)  # subnormals take the CPU's slow path (see train_repr.flush_denormal)
+    configure_torch(args.threads or 0, flush_denormal=True)  # subnormals take the CPU's slow path
     device = args.device
     try:
         dataset = load_dataset(args.dataset, split="held", verify=not args.no_verify)
@@ -361,20 +368,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         from momo_rl.evaluation.spec import run_spec
 
         return run_spec(args, dataset, spec, deltas)
-    map_name = args.map or dataset.meta.get("map")
-    if not map_name:
-        raise EvaluationError(f"dataset {args.dataset} records no 'map' in meta.json; pass --map NAME")
-    try:
-        grid_map = load_map(map_name)
-    except (FileNotFoundError, ValueError) as e:
-        raise EvaluationError(f"map {map_name!r}: {e}") from None
-    if (
-        args.map
-        and dataset.meta.get("map")
-        and _normalise_map(args.map) != _normalise_map(dataset.meta["map"])
-    ):
-        raise EvaluationError(f"--map {args.map!r} is not the dataset's map {dataset.meta['map']!r}")
-
+    grid_map = _grid_map(args, dataset)
     methods, ivi, loaded = load_methods(args, dataset, device)
     queries = sample_queries(
         dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1, grid_map=grid_map, device=device
@@ -391,46 +385,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             report[name]["loaded"] = infos
 
     metrics: dict[str, Any] = {
-        "protocol": {
-            "dataset": str(args.dataset),
-            "dataset_hash": {
-                "held": dataset.content_hash,
-                "train": dataset.meta.get("content_hash", {}).get("train"),
-            },
-            "map": grid_map.name,
-            "deltas": deltas,
-            "delta_spec": args.delta,
-            "n_waypoints": args.waypoints,
-            "knn": args.knn,
-            "queries": len(queries),
-            "queries_requested": args.queries,
-            "query_candidates": queries.candidates,
-            "query_trajectories": [int(i) for i in queries.trajectory],
-            "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
-            "seed": args.seed,
-            "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
-            "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
-            "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
-            "path_risk": "polyline start → waypoints → goal resampled every ≤ 0.05 m, δ of the map at each "
-                         "point (max δ inside an obstacle); path_cvar = CVaR_α of those points, path_cost "
-                         "= line integral of δ; headline ρ on path_cvar (momo_rl.evaluation.paths)",
-            "routes": None if setup.routes is None else {
-                "families": [f.name for f in setup.routes.families], "queries": len(setup.routes),
-                "labels": "risky: crosses a risky gate; safe: a safe gate and no risky one; other: neither",
-            },
-            "support": {
-                "states": int(len(setup.support)),
-                "held_out_states": len(dataset),
-                "held_out_trajectories": dataset.num_trajectories,
-                "excluded": "every row of the query trajectories (queries never sit in the decoding support)",
-                "subset": f"seeded random subset (seed {args.seed})" if args.max_support else "all",
-            },
-            "sse_reference": [p for p, _ in ivi] or None,
-            "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
-            "machine": describe_machine(str(device)),
-            "torch": torch.__version__,
-            "device": str(device),
-        },
+        "protocol": _protocol(args, dataset, grid_map, deltas, queries, setup, ivi),
         "methods": report,
         "table": table(report),
         "closed_loop": None,
@@ -444,8 +399,78 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     return metrics
 
 
+def _grid_map(args: argparse.Namespace, dataset: Any) -> Any:
+    """The Point map: ``--map`` or the dataset's, which must agree when both are given."""
+    from momo_rl.checkpoint import map_name as _normalise_map
+    from momo_rl.envs.maps import load_map
+
+    map_name = args.map or dataset.meta.get("map")
+    if not map_name:
+        raise EvaluationError(f"dataset {args.dataset} records no 'map' in meta.json; pass --map NAME")
+    try:
+        grid_map = load_map(map_name)
+    except (FileNotFoundError, ValueError) as e:
+        raise EvaluationError(f"map {map_name!r}: {e}") from None
+    if (
+        args.map
+        and dataset.meta.get("map")
+        and _normalise_map(args.map) != _normalise_map(dataset.meta["map"])
+    ):
+        raise EvaluationError(f"--map {args.map!r} is not the dataset's map {dataset.meta['map']!r}")
+    return grid_map
+
+
+def _protocol(args: argparse.Namespace, dataset: Any, grid_map: Any, deltas: list[float], queries: Any,
+              setup: Any, ivi: list[Any]) -> dict[str, Any]:
+    """metrics.json's ``protocol``: what was evaluated, how, and on which machine."""
+    import torch
+
+    device = args.device
+    return {
+        "dataset": str(args.dataset),
+        "dataset_hash": {
+            "held": dataset.content_hash,
+            "train": dataset.meta.get("content_hash", {}).get("train"),
+        },
+        "map": grid_map.name,
+        "deltas": deltas,
+        "delta_spec": args.delta,
+        "n_waypoints": args.waypoints,
+        "knn": args.knn,
+        "queries": len(queries),
+        "queries_requested": args.queries,
+        "query_candidates": queries.candidates,
+        "query_trajectories": [int(i) for i in queries.trajectory],
+        "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
+        "seed": args.seed,
+        "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
+        "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
+        "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
+        "path_risk": "polyline start → waypoints → goal resampled every ≤ 0.05 m, δ of the map at each "
+                     "point (max δ inside an obstacle); path_cvar = CVaR_α of those points, path_cost "
+                     "= line integral of δ; headline ρ on path_cvar (momo_rl.evaluation.paths)",
+        "routes": None if setup.routes is None else {
+            "families": [f.name for f in setup.routes.families], "queries": len(setup.routes),
+            "labels": "risky: crosses a risky gate; safe: a safe gate and no risky one; other: neither",
+        },
+        "support": {
+            "states": int(len(setup.support)),
+            "held_out_states": len(dataset),
+            "held_out_trajectories": dataset.num_trajectories,
+            "excluded": "every row of the query trajectories (queries never sit in the decoding support)",
+            "subset": f"seeded random subset (seed {args.seed})" if args.max_support else "all",
+        },
+        "sse_reference": [p for p, _ in ivi] or None,
+        "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
+        "machine": describe_machine(str(device)),
+        "torch": torch.__version__,
+        "device": str(device),
+    }
+
+
 def _run_closed_loop(args: argparse.Namespace, setup: Any, results: dict[str, list[Any]], out: Path
                      ) -> dict[str, Any]:
+    from momo_rl.checkpoint import CheckpointError
     from momo_rl.evaluation.closed_loop import ClosedLoopInputs, evaluate
 
     cfg = closed_loop_config(args, setup.alpha)
@@ -508,9 +533,14 @@ def write_outputs(
     plot_queries: int,
     routes: Any = None,
 ) -> None:
-    from momo_rl.evaluation import plots
-
     atomic_write_json(out / "metrics.json", _jsonable(metrics))
+    _save_plans(out, results, queries, deltas)
+    _plot_behaviour(out, metrics, results, grid_map, deltas, routes)
+    _plot_open_loop(out, metrics, results, queries, grid_map, deltas, plot_queries)
+
+
+def _save_plans(out: Path, results: dict[str, list[Any]], queries: Any, deltas: list[float]) -> None:
+    """plans.npz: the queries and, per method and seed, plans, costs, SSE, path metrics, route plans."""
     arrays = {
         "deltas": np.asarray(deltas),
         "query_start": queries.start.cpu().numpy(),
@@ -528,7 +558,12 @@ def write_outputs(
                 arrays[f"{name}/seed{i}/route_plans"] = r.route_plans
                 arrays[f"{name}/seed{i}/route_labels"] = r.route_labels
     np.savez_compressed(out / "plans.npz", **arrays)
-    _plot_behaviour(out, metrics, results, grid_map, deltas, routes)
+
+
+def _plot_open_loop(out: Path, metrics: dict[str, Any], results: dict[str, list[Any]], queries: Any,
+                    grid_map: Any, deltas: list[float], plot_queries: int) -> None:
+    """plans_<method>.png (the first queries' plans), cost_vs_delta.png, sse_ratio.png."""
+    from momo_rl.evaluation import plots
 
     k = min(plot_queries, len(queries))
     starts, goals = queries.start.cpu().numpy(), queries.goal.cpu().numpy()
@@ -549,28 +584,9 @@ def write_outputs(
                 query_labels=labels,
             )
     if len(deltas) >= 2:
-        curves = {}
-        for name, m in metrics["methods"].items():
-            by_delta = m["seeds"][0]["cost_by_delta"].values() if len(m["seeds"]) == 1 else None
-            if by_delta is not None:
-                rows = list(by_delta)
-                curves[name] = {
-                    "deltas": [r["delta"] for r in rows],
-                    "mean": [r["mean"] for r in rows],
-                    "lo": [r["mean_ci"][0] for r in rows],
-                    "hi": [r["mean_ci"][1] for r in rows],
-                }
-            else:  # several seeds: mean over seeds, band = spread of the seed means
-                seed_means = np.array([[r["mean"] for r in s["cost_by_delta"].values()] for s in m["seeds"]])
-                curves[name] = {
-                    "deltas": deltas,
-                    "mean": seed_means.mean(0),
-                    "lo": seed_means.min(0),
-                    "hi": seed_means.max(0),
-                }
         plots.plot_cost_curves(
             out / "cost_vs_delta.png",
-            curves,
+            _plan_cost_curves(metrics, deltas),
             title=f"{grid_map.name}: plan cost vs Δ ({len(queries)} queries)",
             band="95 % bootstrap CI of the mean (several seeds: range of the seed means)",
         )
@@ -586,6 +602,31 @@ def write_outputs(
         plots.plot_sse_ratio(
             out / "sse_ratio.png", ratios, title=f"{grid_map.name}: waypoint SSE relative to IvI"
         )
+
+
+def _plan_cost_curves(metrics: dict[str, Any], deltas: list[float]) -> dict[str, dict[str, Any]]:
+    """Per method, the plan cost's mean curve over Δ and its band: the bootstrap CI for one seed, the
+    range of the seed means for several."""
+    curves = {}
+    for name, m in metrics["methods"].items():
+        by_delta = m["seeds"][0]["cost_by_delta"].values() if len(m["seeds"]) == 1 else None
+        if by_delta is not None:
+            rows = list(by_delta)
+            curves[name] = {
+                "deltas": [r["delta"] for r in rows],
+                "mean": [r["mean"] for r in rows],
+                "lo": [r["mean_ci"][0] for r in rows],
+                "hi": [r["mean_ci"][1] for r in rows],
+            }
+        else:  # several seeds: mean over seeds, band = spread of the seed means
+            seed_means = np.array([[r["mean"] for r in s["cost_by_delta"].values()] for s in m["seeds"]])
+            curves[name] = {
+                "deltas": deltas,
+                "mean": seed_means.mean(0),
+                "lo": seed_means.min(0),
+                "hi": seed_means.max(0),
+            }
+    return curves
 
 
 def _jsonable(obj: Any) -> Any:
@@ -607,6 +648,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
+        validate_args(args)  # bad flags answered at once, before the heavy imports
         with hold_lock(args.out):  # a second evaluate into the same --out is refused at once
             metrics = run(args)
     except (EvaluationError, ExistsError, LockError) as e:
