@@ -112,17 +112,12 @@ def cost_image(grid_map: GridMap, pixels_per_cell: int = 8) -> tuple[np.ndarray,
     return np.asarray(risk_cost(xy, grid_map)), [x0, x1, y0, y1]
 
 
-def plot_dataset(
-    ds: OfflineDataset, grid_map: GridMap, cfg: PlotConfig
-) -> tuple[bytes, list[dict[str, Any]]]:
+def _draw_trajectories(fig: Any, ax: Any, ds: OfflineDataset, grid_map: GridMap, cfg: PlotConfig) -> None:
+    """The map's cost field and walls with ``cfg.n_per_level`` trajectories per level, coloured by Δ."""
     rng = np.random.default_rng(cfg.seed)
-    summary = level_summary(ds, grid_map, cfg.stats_per_level, cfg.seed)
     level = ds.traj["risk_level"].numpy()
     delta = ds.traj["delta"].numpy()
     obs = ds.td["observation"]
-    fig, axes = plt.subplots(1, 3, figsize=(17, 5.6), gridspec_kw={"width_ratios": [1.25, 1, 0.8]})
-
-    ax = axes[0]
     img, extent = cost_image(grid_map)
     field = ax.imshow(img, extent=extent, origin="upper", cmap="YlOrBr", vmin=0, vmax=1.3)
     occ = np.ma.masked_where(~grid_map.occupancy, np.ones(grid_map.shape))
@@ -152,9 +147,13 @@ def plot_dataset(
     ax.set_xlabel("x [m]")
     ax.set_ylabel("y [m]")
 
-    ax = axes[1]
+
+def _draw_delta_histograms(ax: Any, ds: OfflineDataset, summary: list[dict[str, Any]],
+                           level_colors: np.ndarray) -> None:
+    """Δ's distribution per risk level, with its median."""
+    level = ds.traj["risk_level"].numpy()
+    delta = ds.traj["delta"].numpy()
     bins = np.linspace(0, 1, 21)
-    level_colors = plt.get_cmap("viridis")(np.linspace(0.1, 0.9, len(summary)))
     for row, c in zip(summary, level_colors):
         d = delta[level == row["level"]]
         ax.hist(d, bins=bins, density=True, histtype="stepfilled", alpha=0.3, color=c)
@@ -174,7 +173,10 @@ def plot_dataset(
     ax.set_ylim(0, ax.get_ylim()[1] * 1.3)  # room for the legend
     ax.legend(fontsize=8, loc="upper left", framealpha=0.9)
 
-    ax = axes[2]
+
+def _draw_level_bars(ax: Any, grid_map: GridMap, summary: list[dict[str, Any]], level_colors: np.ndarray
+                     ) -> None:
+    """Per risk level, the per-trajectory mean clearance (proximity cost) or field cost, ±1 sd."""
     proximity = grid_map.cost == "proximity"
     key, err, label = (
         ("mean_clearance", "clearance_std", "mean obstacle clearance d_o [m]")
@@ -186,6 +188,17 @@ def plot_dataset(
     ax.set_xticks(xs, [f"w = {r['risk_weight']:g}" for r in summary])
     ax.set_ylabel(label)
     ax.set_title("per-trajectory mean, by risk level (±1 sd)")
+
+
+def plot_dataset(
+    ds: OfflineDataset, grid_map: GridMap, cfg: PlotConfig
+) -> tuple[bytes, list[dict[str, Any]]]:
+    summary = level_summary(ds, grid_map, cfg.stats_per_level, cfg.seed)
+    fig, axes = plt.subplots(1, 3, figsize=(17, 5.6), gridspec_kw={"width_ratios": [1.25, 1, 0.8]})
+    level_colors = plt.get_cmap("viridis")(np.linspace(0.1, 0.9, len(summary)))
+    _draw_trajectories(fig, axes[0], ds, grid_map, cfg)
+    _draw_delta_histograms(axes[1], ds, summary, level_colors)
+    _draw_level_bars(axes[2], grid_map, summary, level_colors)
     fig.suptitle(
         f"dataset {ds.path.name if ds.path else ''} [{ds.split}]: {len(ds):,} transitions, "
         f"{ds.num_trajectories:,} trajectories, θ = {grid_map.theta:g} m, cost = {grid_map.cost}"

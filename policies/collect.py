@@ -101,6 +101,101 @@ def _draw_tasks(planner: GridPlanner, n: int, min_hops: int, max_risk: float, rn
     return starts, goals, s_rc, g_rc
 
 
+class _ChunkRun:
+    """K agents in one MuJoCo model collecting one chunk's trajectories: every agent that finishes (goal
+    reached or step budget spent) starts the chunk's next episode until ``n_episodes`` have run."""
+
+    def __init__(self, planner: GridPlanner, cfg: CollectConfig, first_episode: int, n_episodes: int,
+                 rng: np.random.Generator) -> None:
+        self.planner, self.cfg, self.n_episodes, self.rng = planner, cfg, n_episodes, rng
+        grid_map = planner.grid_map
+        k = self.k = min(cfg.n_agents, n_episodes)
+        self.model = point_model(grid_map, k)
+        self.data = mujoco.MjData(self.model)
+        self.follower = WaypointFollower(k, grid_map.cell_size, cfg.pd, rng=rng)
+        self.centers = grid_map.cell_centers()
+        self.episode_of_agent = -np.ones(k, dtype=np.int64)
+        self.step_of_agent = np.zeros(k, dtype=np.int64)
+        self.goal_of_agent = np.zeros((k, 2))
+        self.next_episode = 0  # local counter
+        self.levels = (first_episode + np.arange(n_episodes)) % len(cfg.risk_weights)
+        self.records: dict[str, list[np.ndarray]] = {
+            "observation": [], "action": [], "next_observation": [], "done": [], "episode": []}
+        self.stats = CollectStats()
+        self.truncated_eps: list[int] = []
+
+    def start(self, agents: np.ndarray) -> None:
+        """Give ``agents`` the next episodes: a task, its cell path at the episode's level, a reset."""
+        agents = agents[: max(0, self.n_episodes - self.next_episode)]
+        if len(agents) == 0:
+            return
+        eps = self.next_episode + np.arange(len(agents))
+        self.next_episode += len(agents)
+        cfg, centers = self.cfg, self.centers
+        s, g, s_rc, g_rc = _draw_tasks(self.planner, len(agents), cfg.min_cell_distance, cfg.task_max_risk,
+                                       self.rng)
+        paths = self.planner.paths(s_rc, g_rc, self.levels[eps], self.rng)
+        # Waypoints: the path's cells after the start cell, the last one replaced by the exact goal.
+        wps = [np.concatenate([centers[p[1:-1, 0], p[1:-1, 1]], g[i : i + 1]]) for i, p in enumerate(paths)]
+        self.follower.assign(agents, wps)
+        self.data.qpos.reshape(self.k, 2)[agents] = s
+        self.data.qvel.reshape(self.k, 2)[agents] = 0.0
+        self.episode_of_agent[agents] = eps
+        self.step_of_agent[agents] = 0
+        self.goal_of_agent[agents] = g
+
+    def step(self) -> np.ndarray:
+        """One physics step of every agent, recorded for the active ones; the agents that finished."""
+        k, data = self.k, self.data
+        active = self.episode_of_agent >= 0
+        pos = data.qpos.reshape(k, 2).copy()
+        vel = data.qvel.reshape(k, 2).copy()
+        action = self.follower(pos, vel)
+        action[~active] = 0.0
+        data.ctrl[:] = action.reshape(-1)
+        mujoco.mj_step(self.model, data)
+        self.stats.steps += 1
+        npos = data.qpos.reshape(k, 2).copy()
+        nvel = data.qvel.reshape(k, 2).copy()
+        self.step_of_agent += active
+        reached = np.linalg.norm(npos - self.goal_of_agent, axis=-1) <= self.cfg.goal_radius
+        done = active & (reached | (self.step_of_agent >= self.cfg.max_steps))
+        idx = np.flatnonzero(active)
+        rec = self.records
+        rec["observation"].append(np.concatenate([pos, vel], axis=1)[idx].astype(np.float32))
+        rec["action"].append(action[idx].astype(np.float32))
+        rec["next_observation"].append(np.concatenate([npos, nvel], axis=1)[idx].astype(np.float32))
+        rec["episode"].append(self.episode_of_agent[idx].copy())
+        rec["done"].append(done[idx])
+        finished = np.flatnonzero(done)
+        self.truncated_eps.extend(self.episode_of_agent[finished[~reached[finished]]].tolist())
+        return finished
+
+    def run(self, progress: Callable[[int], None] | None) -> None:
+        self.start(np.arange(self.k))
+        mujoco.mj_forward(self.model, self.data)
+        while np.any(self.episode_of_agent >= 0):
+            finished = self.step()
+            if len(finished):
+                self.episode_of_agent[finished] = -1
+                self.start(finished)
+                if progress is not None:
+                    progress(len(finished))
+
+    def result(self) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
+        """Transitions by trajectory (steps in time order, episodes renumbered 0..), their levels, stats."""
+        episode = np.concatenate(self.records["episode"])
+        order = np.argsort(episode, kind="stable")  # contiguous trajectories, steps in time order
+        out = {key: (episode if key == "episode" else np.concatenate(parts))[order]
+               for key, parts in self.records.items()}
+        self.stats.truncated = len(self.truncated_eps)
+        if self.truncated_eps and not self.cfg.keep_truncated:
+            keep = ~np.isin(out["episode"], np.asarray(self.truncated_eps))
+            out = {k: v[keep] for k, v in out.items()}
+        kept_eps, out["episode"] = np.unique(out["episode"], return_inverse=True)
+        return out, self.levels[kept_eps], self.stats
+
+
 def _collect_chunk(
     planner: GridPlanner,
     cfg: CollectConfig,
@@ -110,89 +205,9 @@ def _collect_chunk(
     progress: Callable[[int], None] | None = None,
 ) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
     """Trajectories ``first_episode .. first_episode + n_episodes - 1`` of the run, from their own seed."""
-    rng = np.random.default_rng(seed)
-    grid_map = planner.grid_map
-    n_levels = len(cfg.risk_weights)
-    k_agents = min(cfg.n_agents, n_episodes)
-    model = point_model(grid_map, k_agents)
-    data = mujoco.MjData(model)
-    follower = WaypointFollower(k_agents, grid_map.cell_size, cfg.pd, rng=rng)
-    centers = grid_map.cell_centers()
-
-    episode_of_agent = -np.ones(k_agents, dtype=np.int64)
-    step_of_agent = np.zeros(k_agents, dtype=np.int64)
-    goal_of_agent = np.zeros((k_agents, 2))
-    next_episode = 0  # local counter
-    levels = (first_episode + np.arange(n_episodes)) % n_levels
-
-    def start(agents: np.ndarray) -> None:
-        nonlocal next_episode
-        agents = agents[: max(0, n_episodes - next_episode)]
-        if len(agents) == 0:
-            return
-        eps = next_episode + np.arange(len(agents))
-        next_episode += len(agents)
-        s, g, s_rc, g_rc = _draw_tasks(planner, len(agents), cfg.min_cell_distance, cfg.task_max_risk, rng)
-        paths = planner.paths(s_rc, g_rc, levels[eps], rng)
-        # Waypoints: the path's cells after the start cell, the last one replaced by the exact goal.
-        wps = [np.concatenate([centers[p[1:-1, 0], p[1:-1, 1]], g[i : i + 1]]) for i, p in enumerate(paths)]
-        follower.assign(agents, wps)
-        qpos = data.qpos.reshape(k_agents, 2)
-        qvel = data.qvel.reshape(k_agents, 2)
-        qpos[agents] = s
-        qvel[agents] = 0.0
-        episode_of_agent[agents] = eps
-        step_of_agent[agents] = 0
-        goal_of_agent[agents] = g
-
-    start(np.arange(k_agents))
-    mujoco.mj_forward(model, data)
-    rec_obs, rec_act, rec_next, rec_ep, rec_done = [], [], [], [], []
-    stats = CollectStats()
-    truncated_eps: list[int] = []
-    while np.any(episode_of_agent >= 0):
-        active = episode_of_agent >= 0
-        pos = data.qpos.reshape(k_agents, 2).copy()
-        vel = data.qvel.reshape(k_agents, 2).copy()
-        action = follower(pos, vel)
-        action[~active] = 0.0
-        data.ctrl[:] = action.reshape(-1)
-        mujoco.mj_step(model, data)
-        stats.steps += 1
-        npos = data.qpos.reshape(k_agents, 2).copy()
-        nvel = data.qvel.reshape(k_agents, 2).copy()
-        step_of_agent += active
-        reached = np.linalg.norm(npos - goal_of_agent, axis=-1) <= cfg.goal_radius
-        timeout = step_of_agent >= cfg.max_steps
-        done = active & (reached | timeout)
-        idx = np.flatnonzero(active)
-        rec_obs.append(np.concatenate([pos, vel], axis=1)[idx].astype(np.float32))
-        rec_act.append(action[idx].astype(np.float32))
-        rec_next.append(np.concatenate([npos, nvel], axis=1)[idx].astype(np.float32))
-        rec_ep.append(episode_of_agent[idx].copy())
-        rec_done.append(done[idx])
-        finished = np.flatnonzero(done)
-        if len(finished):
-            truncated_eps.extend(episode_of_agent[finished[~reached[finished]]].tolist())
-            episode_of_agent[finished] = -1
-            start(finished)
-            if progress is not None:
-                progress(len(finished))
-    episode = np.concatenate(rec_ep)
-    order = np.argsort(episode, kind="stable")  # contiguous trajectories, steps in time order
-    out = {
-        "observation": np.concatenate(rec_obs)[order],
-        "action": np.concatenate(rec_act)[order],
-        "next_observation": np.concatenate(rec_next)[order],
-        "done": np.concatenate(rec_done)[order],
-        "episode": episode[order],
-    }
-    stats.truncated = len(truncated_eps)
-    if truncated_eps and not cfg.keep_truncated:
-        keep = ~np.isin(out["episode"], np.asarray(truncated_eps))
-        out = {k: v[keep] for k, v in out.items()}
-    kept_eps, out["episode"] = np.unique(out["episode"], return_inverse=True)
-    return out, levels[kept_eps], stats
+    chunk = _ChunkRun(planner, cfg, first_episode, n_episodes, np.random.default_rng(seed))
+    chunk.run(progress)
+    return chunk.result()
 
 
 _PLANNER: GridPlanner | None = None  # shared with forked workers (copy-on-write), built once per run

@@ -179,6 +179,62 @@ def _save_split(directory: Path, steps: TensorDict, traj: TensorDict) -> dict[st
 # ----------------------------------------------------------------------------------------- writing
 
 
+def _check_write_options(alpha: float, held_fraction: float, scaler: str | DeltaScaler,
+                         metadata: dict[str, Any] | None) -> tuple[DeltaScaler, dict[str, Any]]:
+    """Refuse bad options of :func:`write_dataset`; the scaler (made from a kind name) and the metadata."""
+    if not 0.0 < float(alpha) < 1.0:
+        raise ValueError(f"CVaR level alpha must lie in (0, 1), got {alpha}")
+    if not 0.0 < float(held_fraction) < 1.0:
+        raise ValueError(f"held_fraction must lie in (0, 1), got {held_fraction}")
+    scaler = DeltaScaler(scaler) if isinstance(scaler, str) else scaler
+    if not isinstance(scaler, DeltaScaler):
+        raise TypeError(f"scaler must be a kind name or a DeltaScaler, got {type(scaler).__name__}")
+    metadata = dict(metadata or {})
+    clash = sorted(set(metadata) & set(_RESERVED_META))
+    if clash:
+        raise ValueError(f"metadata keys {clash} are reserved for write_dataset's own fields")
+    try:
+        json.dumps(metadata)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"metadata must be JSON-serialisable: {e}") from None
+    return scaler, metadata
+
+
+def _check_risk_level(risk_level: Tensor, n_traj: int) -> Tensor:
+    """One finite risk level per trajectory, on the CPU, as int64 / float32 / float64."""
+    risk_level = torch.as_tensor(risk_level).to("cpu")
+    if risk_level.shape != (n_traj,):
+        raise ValueError(f"risk_level must be [{n_traj}] (one per episode), not {list(risk_level.shape)}")
+    if risk_level.is_floating_point() and not torch.isfinite(risk_level).all():
+        raise ValueError("risk_level contains NaN or inf")
+    if risk_level.dtype not in (torch.int64, torch.float32, torch.float64):
+        risk_level = risk_level.to(torch.float32)
+    return risk_level
+
+
+def _split_rows(transitions: TensorDictBase, starts: Tensor, lengths: Tensor, ids: Tensor,
+                per_trajectory: dict[str, Tensor]) -> tuple[TensorDictBase, TensorDict]:
+    """The steps [n] of trajectories ``ids`` (renumbered 0..len(ids)-1, each step labelled with its
+    trajectory's Δ) and their per-trajectory table [len(ids)]: start, length, cvar, delta, risk_level,
+    source_episode."""
+    split_lengths = lengths[ids]
+    split_starts = torch.cumsum(split_lengths, 0) - split_lengths
+    # Steps of the chosen trajectories, in order: start of each + arange within it.
+    within = torch.arange(int(split_lengths.sum()))
+    within -= torch.repeat_interleave(split_starts, split_lengths)
+    step_index = torch.repeat_interleave(starts[ids], split_lengths) + within
+    steps = transitions[step_index]
+    steps[EPISODE] = torch.repeat_interleave(torch.arange(ids.numel()), split_lengths)
+    steps["delta"] = torch.repeat_interleave(per_trajectory["delta"][ids], split_lengths)[:, None]
+    traj = TensorDict(
+        {"start": split_starts, "length": split_lengths, "cvar": per_trajectory["cvar"][ids],
+         "delta": per_trajectory["delta"][ids], "risk_level": per_trajectory["risk_level"][ids],
+         "source_episode": ids},
+        batch_size=[ids.numel()],
+    )
+    return steps, traj
+
+
 def write_dataset(
     path: str | os.PathLike,
     transitions: TensorDictBase,
@@ -207,32 +263,10 @@ def write_dataset(
         metadata: JSON-serialisable facts (env, map, seeds, risk weights, ...), merged into meta.json.
         overwrite: replace an existing dataset at ``path`` (only once the new one is complete).
     """
-    if not 0.0 < float(alpha) < 1.0:
-        raise ValueError(f"CVaR level alpha must lie in (0, 1), got {alpha}")
-    if not 0.0 < float(held_fraction) < 1.0:
-        raise ValueError(f"held_fraction must lie in (0, 1), got {held_fraction}")
-    scaler = DeltaScaler(scaler) if isinstance(scaler, str) else scaler
-    if not isinstance(scaler, DeltaScaler):
-        raise TypeError(f"scaler must be a kind name or a DeltaScaler, got {type(scaler).__name__}")
-    metadata = dict(metadata or {})
-    clash = sorted(set(metadata) & set(_RESERVED_META))
-    if clash:
-        raise ValueError(f"metadata keys {clash} are reserved for write_dataset's own fields")
-    try:
-        json.dumps(metadata)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"metadata must be JSON-serialisable: {e}") from None
-
+    scaler, metadata = _check_write_options(alpha, held_fraction, scaler, metadata)
     transitions = transitions.to("cpu")
     starts, lengths = _validate_transitions(transitions)
-    n_traj = lengths.numel()
-    risk_level = torch.as_tensor(risk_level).to("cpu")
-    if risk_level.shape != (n_traj,):
-        raise ValueError(f"risk_level must be [{n_traj}] (one per episode), not {list(risk_level.shape)}")
-    if risk_level.is_floating_point() and not torch.isfinite(risk_level).all():
-        raise ValueError("risk_level contains NaN or inf")
-    if risk_level.dtype not in (torch.int64, torch.float32, torch.float64):
-        risk_level = risk_level.to(torch.float32)
+    risk_level = _check_risk_level(risk_level, lengths.numel())
 
     cvar = segment_cvar(transitions[COST].reshape(-1), lengths, alpha).to(torch.float32)
     held = _split_trajectories(risk_level, float(held_fraction), seed)
@@ -254,24 +288,13 @@ def write_dataset(
     }
     with atomic_directory(path, overwrite) as tmp:
         for split, ids in (("train", (~held).nonzero().reshape(-1)), ("held", held.nonzero().reshape(-1))):
-            split_lengths = lengths[ids]
-            split_starts = torch.cumsum(split_lengths, 0) - split_lengths
-            # Steps of the chosen trajectories, in order: start of each + arange within it.
-            within = torch.arange(int(split_lengths.sum()))
-            within -= torch.repeat_interleave(split_starts, split_lengths)
-            step_index = torch.repeat_interleave(starts[ids], split_lengths) + within
-            steps = transitions[step_index]
-            steps[EPISODE] = torch.repeat_interleave(torch.arange(ids.numel()), split_lengths)
-            steps["delta"] = torch.repeat_interleave(delta[ids], split_lengths)[:, None]
-            traj = TensorDict(
-                {"start": split_starts, "length": split_lengths, "cvar": cvar[ids], "delta": delta[ids],
-                 "risk_level": risk_level[ids], "source_episode": ids},
-                batch_size=[ids.numel()],
-            )
+            steps, traj = _split_rows(transitions, starts, lengths, ids,
+                                      {"cvar": cvar, "delta": delta, "risk_level": risk_level})
             files = _save_split(tmp / split, steps, traj)
             meta["files"][split] = files
             meta["content_hash"][split] = _split_hash(files)
-            meta["counts"][split] = {"trajectories": int(ids.numel()), "transitions": int(step_index.numel())}
+            n_steps = int(steps.batch_size[0])
+            meta["counts"][split] = {"trajectories": int(ids.numel()), "transitions": n_steps}
         atomic_write_json(tmp / META_FILE, meta)
         mark_output(tmp, DATASET_PROGRAM)
     return path
