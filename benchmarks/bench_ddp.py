@@ -18,7 +18,6 @@ from __future__ import annotations
 import argparse
 import os
 import socket
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -175,7 +174,7 @@ def measure_rate(world: int, batch: int, steps: int) -> float:
 
 
 def main() -> None:
-    sys.path.insert(0, str(REPO / "benchmarks"))
+    # a sibling module: on sys.path as this script's folder (python benchmarks/bench_ddp.py)
     from bench_planning import publish
 
     from momo_rl.runs import describe_machine

@@ -17,17 +17,16 @@ import argparse
 import statistics
 import sys
 import time
-from pathlib import Path
 
 import torch
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_planning import REPO, gemm_gflops, publish, support_states  # noqa: E402
+# bench_planning is a sibling module: on sys.path as this script's folder
+from bench_planning import REPO, gemm_gflops, publish, support_states
 
-from momo_rl.models.config import ModelConfig  # noqa: E402
-from momo_rl.models.encoders import FrozenEncoder  # noqa: E402
-from momo_rl.models.representation import make_representation  # noqa: E402
-from momo_rl.runs import describe_machine  # noqa: E402
+from momo_rl.models.config import ModelConfig
+from momo_rl.models.encoders import FrozenEncoder
+from momo_rl.models.representation import make_representation
+from momo_rl.runs import describe_machine
 
 KERNEL = r"""
 #include <torch/extension.h>

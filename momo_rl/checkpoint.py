@@ -190,11 +190,12 @@ def prune_checkpoints(run_dir: str | Path, keep: int) -> None:
             f.unlink(missing_ok=True)
 
 
-def _flatten(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+def flatten_config(d: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested config dict as ``{"a.b.c": value}`` (to compare two configs key by key)."""
     out: dict[str, Any] = {}
     for k, v in d.items():
         if isinstance(v, Mapping):
-            out.update(_flatten(v, f"{prefix}{k}."))
+            out.update(flatten_config(v, f"{prefix}{k}."))
         else:
             out[f"{prefix}{k}"] = v
     return out
@@ -213,7 +214,7 @@ def check_compatible(ckpt: Checkpoint, *, config: Mapping[str, Any] | None = Non
                               f"but the dataset given has content hash {dataset_hash!r}")
     if config is not None:
         allowed = [k.removesuffix("*") for k in may_differ]
-        old, new = _flatten(ckpt.config), _flatten(config)
+        old, new = flatten_config(ckpt.config), flatten_config(config)
         diff = [k for k in sorted(set(old) | set(new)) if old.get(k, "<missing>") != new.get(k, "<missing>")
                 and not any(k == a or (a.endswith(".") and k.startswith(a)) for a in allowed)]
         if diff:

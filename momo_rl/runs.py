@@ -8,12 +8,15 @@ a refused rerun of a trainer stays cheap.
 from __future__ import annotations
 
 import csv
+import importlib.util
 import os
 import platform
 import random
 import shutil
+import sys
 from collections.abc import Mapping, Sequence
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 from momo_rl.io import ExistsError, check_overwrite, mark_output
@@ -42,6 +45,25 @@ def start_fresh(run_dir: Path, program: str) -> None:
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     mark_output(run_dir, program)
+
+
+def load_script(relative: str) -> ModuleType:
+    """Import a script of this repository that is no package module (``train_repr.py``,
+    ``train_tracker.py``, ``datasets/generate.py``: ``relative`` to the repository root) by its path, once
+    per process, without editing ``sys.path``."""
+    from momo_rl.config import REPO_ROOT
+
+    path = REPO_ROOT / relative
+    if not path.exists():
+        raise FileNotFoundError(f"{path} is missing: it is one of this repository's entry points")
+    name = "_momo_script_" + relative.replace("/", "_").removesuffix(".py")
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 # ---- seeding and torch settings --------------------------------------------------------------------------

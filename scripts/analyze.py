@@ -18,7 +18,6 @@ from pathlib import Path
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))
 
 from momo_rl.analysis import AnalysisProtocol, analyze, plot_analysis  # noqa: E402
 from momo_rl.checkpoint import CheckpointError, load_representation  # noqa: E402

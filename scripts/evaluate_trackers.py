@@ -19,7 +19,6 @@ from pathlib import Path
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))
 
 from momo_rl.checkpoint import load_checkpoint  # noqa: E402
 from momo_rl.config import from_dict, git_commit  # noqa: E402

@@ -45,19 +45,16 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))  # train_repr.py lives at the repo root
-
-from momo_rl.checkpoint import latest_checkpoint, list_checkpoints  # noqa: E402
-from momo_rl.config import CONFIG_DIR, ConfigError, git_commit, load_config, to_dict  # noqa: E402
-from momo_rl.evaluation.report import (  # noqa: E402
+from momo_rl.checkpoint import flatten_config, latest_checkpoint, list_checkpoints
+from momo_rl.config import CONFIG_DIR, REPO_ROOT, ConfigError, git_commit, load_config, to_dict
+from momo_rl.evaluation.report import (
     load_closed_loop_table,
     load_summary,
     write_closed_loop_report,
     write_report,
 )
-from momo_rl.io import atomic_write_json  # noqa: E402
-from momo_rl.runs import describe_machine  # noqa: E402
+from momo_rl.io import atomic_write_json
+from momo_rl.runs import describe_machine, load_script
 
 MAPS = ("four_obstacles", "contour", "apartment")
 METHODS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
@@ -132,16 +129,6 @@ def _rel(path: Path) -> str:
     return os.path.relpath(path) if Path(path).is_absolute() else str(path)
 
 
-def _flat(tree: dict[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in tree.items():
-        if isinstance(v, dict):
-            out.update(_flat(v, f"{prefix}{k}."))
-        else:
-            out[f"{prefix}{k}"] = v
-    return out
-
-
 class Pipeline:
     """Runs (or, dry, prints) the commands and keeps the provenance."""
 
@@ -195,8 +182,7 @@ class Pipeline:
 
     # -- 2. training ----------------------------------------------------------------------------------
     def train(self, map_name: str, method: str, seed: int, dataset: Path) -> Path:
-        import train_repr
-
+        train_repr = load_script("train_repr.py")  # a repo-root script, not a package module
         run_dir = self.runs / map_name / f"{method}-s{seed}"
         files = [CONFIG_DIR / "repr" / f"{map_name}.yaml", *map(Path, self.args.repr_config)]
         overrides = [f"model.kind={method}", f"seed={seed}", f"dataset={dataset}", f"out_dir={run_dir}",
@@ -211,8 +197,8 @@ class Pipeline:
         argv += overrides
         if (run_dir / "config.json").exists():
             # obs_dim is filled in from the dataset by train_repr; the rest must be what we ask for now.
-            stored = _flat(json.loads((run_dir / "config.json").read_text()))
-            wanted = _flat(to_dict(cfg))
+            stored = flatten_config(json.loads((run_dir / "config.json").read_text()))
+            wanted = flatten_config(to_dict(cfg))
             differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k)
                             and k.split(".")[0] not in train_repr.RESUMABLE_KEYS and k != "model.obs_dim")
             if differ:
@@ -246,7 +232,11 @@ class Pipeline:
                                                           for r in d if r.exists()),
                   "code": git_commit()}  # a new commit re-evaluates (committed code is what results cite)
         stamp = self.runs / map_name / "eval.json"
-        key = f"{map_name}/evaluate"
+        return self.evaluate_once(argv, inputs, out, stamp, f"{map_name}/evaluate")
+
+    def evaluate_once(self, argv: list[str], inputs: dict[str, Any], out: Path, stamp: Path, key: str
+                      ) -> Path:
+        """Run an ``evaluate`` command unless ``stamp`` records the same inputs for the metrics in ``out``."""
         if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
             self.command(argv, key, "evaluated with these checkpoints")
             return out
@@ -278,15 +268,8 @@ class Pipeline:
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
                                                           for r in momo),
                   "tracker": str(tracker), "code": git_commit()}
-        stamp = self.runs / map_name / "eval_closed_loop.json"
-        key = f"{map_name}/evaluate_closed_loop"
-        if (out / "metrics.json").exists() and stamp.exists() and json.loads(stamp.read_text()) == inputs:
-            self.command(argv, key, "evaluated with these checkpoints")
-            return out
-        self.command(argv + (["--overwrite"] if out.exists() else []), key)
-        if not self.args.dry_run:
-            atomic_write_json(stamp, inputs)
-        return out
+        return self.evaluate_once(argv, inputs, out, self.runs / map_name / "eval_closed_loop.json",
+                                  f"{map_name}/evaluate_closed_loop")
 
 
 def machine() -> dict[str, Any]:

@@ -12,12 +12,10 @@ from (step, config, dataset hash, git commit). An existing shipped file is kept 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO_ROOT))
 
 from momo_rl.checkpoint import export_checkpoint, latest_checkpoint, load_checkpoint  # noqa: E402
 from momo_rl.config import git_commit  # noqa: E402

@@ -169,7 +169,9 @@ def test_reproduce_refuses_a_run_trained_with_another_recipe(tmp_path, monkeypat
     from momo_rl.config import CONFIG_DIR, load_config, to_dict
 
     script = load_reproduce_script()
-    import train_repr  # importable once the script has put the repo root on sys.path
+    from momo_rl.runs import load_script
+
+    train_repr = load_script("train_repr.py")
 
     monkeypatch.chdir(tmp_path)
     run = tmp_path / "runs" / "point" / "contour" / "momo-s0"
