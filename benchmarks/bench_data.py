@@ -2,6 +2,7 @@
 
     python benchmarks/bench_data.py                       # all of it (~2-3 min on 2 cores)
     python benchmarks/bench_data.py full_generation=false dataset=data/four_obstacles
+    python benchmarks/bench_data.py device=cuda           # the sampler on a GPU (generation stays on CPU)
 
 1. Generation: for each Point map, ``n_trajectories`` trajectories with the map's full dataset config
    (configs/datasets/<map>.yaml), once per worker count; the grid Q-iteration is timed apart (it runs once
@@ -58,6 +59,8 @@ class BenchConfig:
     batch_size: int = 256
     sampler_seconds: float = 3.0
     out: str = "results/benchmarks/data.json"
+    # the sampler's device (generation is MuJoCo on CPU either way); "cuda" without a GPU measures nothing
+    device: str = "cpu"
 
 
 def bench_generation(cfg: BenchConfig, gen: Any) -> dict[str, Any]:
@@ -121,10 +124,13 @@ def bench_full_generation(gen: Any, out_dir: Path, workers: int) -> dict[str, An
 
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_config(BenchConfig, argv)
+    if cfg.device.startswith("cuda") and not torch.cuda.is_available():
+        print(f"device={cfg.device}: CUDA is not available on this machine; nothing measured")
+        return 0
     torch.set_num_threads(1)
     gen = _generate_module()
     result: dict[str, Any] = {
-        "machine": describe_machine("cpu"),
+        "machine": describe_machine(cfg.device),
         # above the core count, other work shared the CPU and the timings are disturbed
         "load_average_1min": {"start": round(os.getloadavg()[0], 2)},
         "command": "python benchmarks/bench_data.py " + " ".join(sys.argv[1:] if argv is None else argv),
@@ -144,7 +150,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(
                     f"note: {dataset_path} has {len(ds):,d} transitions (< 3M, the sampler benchmark's size)"
                 )
-            rates = sampler_throughput(ds, batch_size=cfg.batch_size, duration_s=cfg.sampler_seconds)
+            rates = sampler_throughput(ds, batch_size=cfg.batch_size, duration_s=cfg.sampler_seconds,
+                                       device=cfg.device)
             result["sampler_pairs_per_s"] = round(rates["buffer_pairs_per_s"])
             result["sampler"] = {
                 "dataset_transitions": len(ds),
