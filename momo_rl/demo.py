@@ -12,7 +12,7 @@ Steps, each by the project's own entry point (the same code as the command lines
    ``runs/demo/repr/momo``;
 3. tracker: ``train_tracker.py`` (goal-conditioned SAC, ``configs/tracker/point.yaml`` + overrides) into
    ``runs/demo/tracker``;
-4. ``evaluate --closed-loop`` (open loop when ``momo_rl.evaluation.closed_loop`` is not installed) into
+4. ``evaluate --closed-loop`` into
    ``runs/demo/eval``: ``metrics.json``, ``plans.npz``, the PNG plots; then ``runs/demo/summary.json``.
 
 Pretrained checkpoints live in ``checkpoints/point/four_obstacles/``: ``momo.pt`` (a train_repr
@@ -32,7 +32,6 @@ To ship checkpoints made by the committed recipes (full dataset, CPU MoMo recipe
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import shutil
 import sys
@@ -45,6 +44,7 @@ from typing import Any
 
 from momo_rl.config import CONFIG_DIR, REPO_ROOT, git_commit, load_config
 from momo_rl.io import ExistsError, atomic_write_json
+from momo_rl.runs import load_script
 
 MAP = "four_obstacles"
 DEFAULT_OUT = REPO_ROOT / "runs" / "demo"
@@ -105,21 +105,10 @@ class DemoError(RuntimeError):
 
 def _script(relative: str) -> ModuleType:
     """Import a repo-root script (train_repr.py, train_tracker.py, datasets/generate.py) as a module."""
-    path = REPO_ROOT / relative
-    if not path.exists():
-        raise DemoError(f"{path} is missing: the demo runs the project's own entry points")
-    name = "_momo_demo_" + relative.replace("/", "_").removesuffix(".py")
-    if name in sys.modules:
-        return sys.modules[name]
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def closed_loop_available() -> bool:
-    return True  # kept for callers; the closed loop ships with the library
+    try:
+        return load_script(relative)
+    except FileNotFoundError as e:
+        raise DemoError(f"{e} (the demo runs the project's own entry points)") from None
 
 
 def finished_demo(out: Path, recipe: str, retrain: bool) -> dict[str, Any] | None:
@@ -293,6 +282,78 @@ def format_summary(summary: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+class _Progress:
+    """The demo's log: each step said on stdout and appended to ``out/demo.json``, and its wall time."""
+
+    def __init__(self, out: Path, recipe_name: str, retrain: bool) -> None:
+        self.out, self.t0 = out, time.perf_counter()
+        self.timings: dict[str, float] = {}
+        self.log: dict[str, Any] = {"recipe": recipe_name, "retrain": retrain, "steps": [],
+                                    "started": time.time()}
+        atomic_write_json(out / MARKER, self.log)
+
+    def note(self, message: str) -> None:
+        print(f"[demo] {message}", flush=True)
+        self.log["steps"].append(message)
+        atomic_write_json(self.out / MARKER, self.log)
+
+    def lap(self, name: str, since: float) -> None:
+        self.timings[name] = round(time.perf_counter() - since, 1)
+
+
+def _report_finished(out: Path, done: dict[str, Any], recipe_name: str) -> dict[str, Any]:
+    """Idempotent: a second run reports the first one instead of failing (saying when other code made it)."""
+    made_at, now = done.get("git_commit"), git_commit()
+    if now and made_at != now:  # the results are kept, but say they are another code's
+        by = f"commit {made_at[:10]}" if made_at else "a version that did not record its commit"
+        print(f"[demo] {out} holds a finished demo ({recipe_name}) made by {by}, not by this checkout "
+              f"({now[:10]}): its numbers below are that code's; --overwrite redoes it")
+    else:
+        print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
+    print(format_summary(done))
+    return done
+
+
+def _dataset_and_representation(out: Path, recipe: DemoRecipe, retrain: bool, pretrained: Path,
+                                progress: bool, log: _Progress) -> tuple[Path, Path]:
+    """Steps 1 and 2: the dataset (the support and queries) and the MoMo representation planning on it."""
+    # A shipped representation was trained on the full dataset, so the small one is labelled with that
+    # checkpoint's Δ scaler: Δ then means what the model learnt.
+    t = time.perf_counter()
+    scaler_from = None if retrain else pretrained_scaler(pretrained)
+    dataset_overrides = [*recipe.dataset, *([f"scaler_from={scaler_from}"] if scaler_from else [])]
+    config = DATASET_CONFIG.relative_to(REPO_ROOT)
+    log.note(f"dataset: {config} {' '.join(dataset_overrides)} → {out / 'data'}")
+    dataset = make_dataset(out / "data", DATASET_CONFIG, dataset_overrides, progress)
+    log.lap("dataset_s", t)
+
+    t = time.perf_counter()
+    momo, why = (None, "--retrain") if retrain else pretrained_representation(dataset, pretrained)
+    if momo is None and scaler_from is not None:  # trained here: its own dataset's scale, not the shipped one
+        log.note(f"dataset: relabelling with its own Δ scaler ({why})")
+        dataset = make_dataset(out / "data", DATASET_CONFIG, [*recipe.dataset, "overwrite=true"], progress)
+    if momo is None:
+        log.note(f"representation: training a small MoMo ({why}): {' '.join(recipe.representation)}")
+        momo = train_representation(dataset, out / "repr" / "momo", recipe.representation, progress)
+    else:
+        log.note(why)
+    log.lap("representation_s", t)
+    return dataset, Path(momo)
+
+
+def _tracker(out: Path, recipe: DemoRecipe, retrain: bool, pretrained: Path, log: _Progress) -> Path:
+    """Step 3: the shipped SAC tracker, else a small one trained here."""
+    t = time.perf_counter()
+    tracker, why = (None, "--retrain") if retrain else pretrained_tracker(pretrained)
+    if tracker is None:
+        log.note(f"tracker: training a small SAC tracker ({why}): {' '.join(recipe.tracker)}")
+        tracker = train_tracker(out / "tracker", recipe.tracker)
+    else:
+        log.note(why)
+    log.lap("tracker_s", t)
+    return tracker
+
+
 def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", retrain: bool = False,
              overwrite: bool = False, pretrained: str | Path = PRETRAINED_DIR, progress: bool = True,
              threads: int | None = None) -> dict[str, Any]:
@@ -304,79 +365,25 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
         recipe = RECIPES[recipe]
     out, pretrained = Path(out), Path(pretrained)
     done = None if overwrite else finished_demo(out, recipe_name, retrain)
-    if done is not None:  # idempotent: a second run reports the first one instead of failing
-        made_at, now = done.get("git_commit"), git_commit()
-        if now and made_at != now:  # the results are kept, but say they are another code's
-            by = f"commit {made_at[:10]}" if made_at else "a version that did not record its commit"
-            print(f"[demo] {out} holds a finished demo ({recipe_name}) made by {by}, not by this checkout "
-                  f"({now[:10]}): its numbers below are that code's; --overwrite redoes it")
-        else:
-            print(f"[demo] {out} already holds a finished demo ({recipe_name}); --overwrite redoes it")
-        print(format_summary(done))
-        return done
+    if done is not None:
+        return _report_finished(out, done, recipe_name)
     prepare_out_dir(out, overwrite)
-    t0 = time.perf_counter()
-    timings: dict[str, float] = {}
-    log: dict[str, Any] = {"recipe": recipe_name, "retrain": retrain, "steps": [], "started": time.time()}
-    atomic_write_json(out / MARKER, log)
+    log = _Progress(out, recipe_name, retrain)
+    dataset, momo = _dataset_and_representation(out, recipe, retrain, pretrained, progress, log)
+    tracker = _tracker(out, recipe, retrain, pretrained, log)
 
-    def note(message: str) -> None:
-        print(f"[demo] {message}", flush=True)
-        log["steps"].append(message)
-        atomic_write_json(out / MARKER, log)
-
-    def lap(name: str, since: float) -> None:
-        timings[name] = round(time.perf_counter() - since, 1)
-
-    # -- 1. dataset (the support and queries; a shipped representation was trained on the full one, so
-    # the small dataset is labelled with that checkpoint's Δ scaler: Δ then means what the model learnt)
     t = time.perf_counter()
-    scaler_from = None if retrain else pretrained_scaler(pretrained)
-    dataset_overrides = [*recipe.dataset, *([f"scaler_from={scaler_from}"] if scaler_from else [])]
-    note(f"dataset: {DATASET_CONFIG.relative_to(REPO_ROOT)} {' '.join(dataset_overrides)} → {out / 'data'}")
-    dataset = make_dataset(out / "data", DATASET_CONFIG, dataset_overrides, progress)
-    lap("dataset_s", t)
-
-    # -- 2. representation
-    t = time.perf_counter()
-    momo, why = (None, "--retrain") if retrain else pretrained_representation(dataset, pretrained)
-    if momo is None and scaler_from is not None:  # trained here: its own dataset's scale, not the shipped one
-        note(f"dataset: relabelling with its own Δ scaler ({why})")
-        dataset = make_dataset(out / "data", DATASET_CONFIG, [*recipe.dataset, "overwrite=true"], progress)
-    if momo is None:
-        note(f"representation: training a small MoMo ({why}): {' '.join(recipe.representation)}")
-        momo = train_representation(dataset, out / "repr" / "momo", recipe.representation, progress)
-    else:
-        note(why)
-    lap("representation_s", t)
-
-    # -- 3. tracker (only worth training when closed-loop evaluation exists)
-    t = time.perf_counter()
-    tracker: Path | None = None
-    if not closed_loop_available():
-        note("closed-loop evaluation (momo_rl.evaluation.closed_loop) is not available yet: no tracker, "
-             "stopping after open loop")
-    else:
-        tracker, why = (None, "--retrain") if retrain else pretrained_tracker(pretrained)
-        if tracker is None:
-            note(f"tracker: training a small SAC tracker ({why}): {' '.join(recipe.tracker)}")
-            tracker = train_tracker(out / "tracker", recipe.tracker)
-        else:
-            note(why)
-    lap("tracker_s", t)
-
-    # -- 4. evaluation
-    t = time.perf_counter()
-    note("evaluation: " + ("closed loop (SAC and PD trackers) and open loop" if tracker else "open loop"))
-    metrics = run_evaluation(out / "eval", dataset, Path(momo), tracker, recipe, threads)
-    lap("evaluation_s", t)
-    timings["total_s"] = round(time.perf_counter() - t0, 1)
+    log.note("evaluation: closed loop (SAC and PD trackers) and open loop")
+    metrics = run_evaluation(out / "eval", dataset, momo, tracker, recipe, threads)
+    log.lap("evaluation_s", t)
+    timings = log.timings
+    timings["total_s"] = round(time.perf_counter() - log.t0, 1)
 
     summary = {**summarize(metrics), "recipe": recipe_name, "representation": str(momo),
-               "tracker": None if tracker is None else str(tracker), "dataset": str(dataset),
+               "tracker": str(tracker), "dataset": str(dataset),
                "metrics": str(out / "eval" / "metrics.json"), "timings": timings, "git_commit": git_commit()}
     atomic_write_json(out / "summary.json", summary)
-    note(f"done in {timings['total_s']} s; metrics and plots in {out / 'eval'}")
+    log.note(f"done in {timings['total_s']} s; metrics and plots in {out / 'eval'}")
     print(format_summary(summary))
     return summary
 

@@ -15,7 +15,6 @@ from momo_rl.data.synthetic import random_walk_transitions
 from momo_rl.demo import (
     MARKER,
     RECIPES,
-    closed_loop_available,
     main,
     pretrained_representation,
     pretrained_tracker,
@@ -54,16 +53,13 @@ def check_outputs(demo: dict) -> None:
     assert set(ol["path_cvar_by_delta"]) == {"0", "0.5", "1"}
     assert ol["path_delta_c"] == pytest.approx(ol["path_cvar_by_delta"]["1"] - ol["path_cvar_by_delta"]["0"])
     assert set(ol["safe_route_by_delta"]) == {"0", "0.5", "1"}  # four obstacles has route queries
-    if closed_loop_available():
-        assert (out / "tracker" / "tracker.pt").exists()
-        assert set(summary["closed_loop"]) == {f"{t}/{layer}" for t in ("sac", "pd")
-                                               for layer in ("none", "grid_detour")}
-        for row in summary["closed_loop"].values():
-            assert set(row["realized_cvar_by_delta"]) == {"0", "0.5", "1"}
-            assert all(0.0 <= r <= 1.0 for r in row["success_by_delta"].values())
-            assert row["control_fixed_plan_rho"] == 0.0  # Δ-agnostic layers: the fixed plan stays flat
-    else:
-        assert summary["closed_loop"] is None
+    assert (out / "tracker" / "tracker.pt").exists()
+    assert set(summary["closed_loop"]) == {f"{t}/{layer}" for t in ("sac", "pd")
+                                           for layer in ("none", "grid_detour")}
+    for row in summary["closed_loop"].values():
+        assert set(row["realized_cvar_by_delta"]) == {"0", "0.5", "1"}
+        assert all(0.0 <= r <= 1.0 for r in row["success_by_delta"].values())
+        assert row["control_fixed_plan_rho"] == 0.0  # Δ-agnostic layers: the fixed plan stays flat
     assert summary["timings"]["total_s"] > 0
 
 
@@ -99,13 +95,11 @@ def check_pretrained_checkpoints_only_on_their_own_map(demo: dict, tmp_path: Pat
     shipped.mkdir(parents=True)
     latest = sorted((demo["out"] / "repr" / "momo" / "checkpoints").glob("step_*.pt"))[-1]
     shutil.copy(latest, shipped / "momo.pt")
-    if closed_loop_available():
-        shutil.copy(demo["out"] / "tracker" / "tracker.pt", shipped / "tracker.pt")
+    shutil.copy(demo["out"] / "tracker" / "tracker.pt", shipped / "tracker.pt")
     summary = run_demo(tmp_path / "again", "tiny", pretrained=shipped, progress=False, threads=1)
     assert summary["representation"] == str(shipped / "momo.pt")  # same map → usable
     assert not (tmp_path / "again" / "repr").exists() and not (tmp_path / "again" / "tracker").exists()
-    if closed_loop_available():
-        assert summary["tracker"] == str(shipped / "tracker.pt")
+    assert summary["tracker"] == str(shipped / "tracker.pt")
     assert summary["open_loop"] == demo["summary"]["open_loop"]  # same checkpoint, data and queries
     # the shipped checkpoint's Δ scaler labelled the new dataset
     meta = json.loads((tmp_path / "again" / "data" / "meta.json").read_text())
