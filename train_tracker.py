@@ -28,18 +28,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from momo_rl import runs  # run directory, seeding, metrics log (shared with train_repr)
 from momo_rl.cli_errors import UserError, run_cli
 from momo_rl.config import check_memory, parse_config, to_dict
 from momo_rl.io import atomic_directory, atomic_write_json, check_output_path, hold_lock, remove_temporaries
-from momo_rl.runs import (
-    MetricsLog,
-    configure_torch,
-    holds_run,
-    refuse_unless_overwrite,
-    seed_everything,
-    start_fresh,
-    start_wandb,
-)
 from policies.tracker_config import TrackerConfig
 
 PROGRAM = "train_tracker"
@@ -58,14 +50,14 @@ CSV_FIELDS = ["frames", "updates", "wall_s", "loss_actor", "loss_qvalue", "alpha
 REPLAY_BYTES_PER_FRAME = 1400  # measured ~1.3 kB per stored transition (Point, float32)
 
 
-def open_log(out: Path, cfg: TrackerConfig, upto: int | None) -> MetricsLog:
+def open_log(out: Path, cfg: TrackerConfig, upto: int | None) -> runs.MetricsLog:
     """``metrics.csv``, appended across resumes (rows after ``upto`` frames, logged by a killed run after
     its last checkpoint, are dropped); an offline wandb mirror with ``wandb=true``."""
     wandb_run = None
     if cfg.wandb:
-        wandb_run = start_wandb(out, to_dict(cfg), project="momo-rl", mode="offline",
+        wandb_run = runs.start_wandb(out, to_dict(cfg), project="momo-rl", mode="offline",
                                 name=f"tracker-{cfg.env.map}-s{cfg.seed}")
-    return MetricsLog(out / "metrics.csv", CSV_FIELDS, "frames", upto, wandb_run=wandb_run,
+    return runs.MetricsLog(out / "metrics.csv", CSV_FIELDS, "frames", upto, wandb_run=wandb_run,
                       extrasaction="ignore")
 
 
@@ -91,8 +83,9 @@ def prepare_out(out: Path, cfg: TrackerConfig) -> Path | None:
     """Resume from, replace, or refuse the run directory (before any work); the checkpoint to resume."""
     check_output_path(out)
     resume_from = resume_point(out, cfg)
-    if resume_from is None and holds_run(out):
-        refuse_unless_overwrite(out, PROGRAM, cfg.overwrite, RUN_FILES, legacy=("checkpoints", "tracker.pt"))
+    if resume_from is None and runs.holds_run(out):
+        runs.refuse_unless_overwrite(out, PROGRAM, cfg.overwrite, RUN_FILES,
+                                     legacy=("checkpoints", "tracker.pt"))
     return resume_from
 
 
@@ -116,7 +109,7 @@ def main(argv: list[str] | None = None) -> dict[str, float]:
 def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, float]:
     from momo_rl.checkpoint import check_compatible, load_checkpoint
 
-    configure_torch(cfg.threads, flush_denormal=True)
+    runs.configure_torch(cfg.threads, flush_denormal=True)
     ckpt = None
     if resume_from is not None:
         ckpt = load_checkpoint(resume_from, map_location=cfg.device)
@@ -128,7 +121,7 @@ def train(cfg: TrackerConfig, out: Path, resume_from: Path | None) -> dict[str, 
                             f"raise steps above {ckpt.step} to train on")
     run = TrackerRun(cfg, out)  # builds the env first: a bad map fails before the directory exists
     if ckpt is None:
-        start_fresh(out, PROGRAM)  # prepare_out allowed replacing it: this program's own run
+        runs.start_fresh(out, PROGRAM)  # prepare_out allowed replacing it: this program's own run
     else:
         remove_temporaries(out)  # a killed run's half-written checkpoint or replay buffer
         run.restore(ckpt, resume_from)
@@ -147,7 +140,7 @@ class TrackerRun:
         from policies.sac import SACAgent, make_her_buffer
 
         self.cfg, self.out, self.device = cfg, out, torch.device(cfg.device)
-        seed_everything(cfg.seed)
+        runs.seed_everything(cfg.seed)
         self.env = make_goal_env(cfg.env, cfg.num_envs, seed=cfg.seed, device=self.device)
         self.agent = SACAgent(self.env.obs_dim, self.env.action_dim, cfg.env.goal_index, cfg.sac,
                               device=self.device)
