@@ -231,6 +231,19 @@ def markdown(table: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def write_paper_table(maps: Sequence[str], args: argparse.Namespace) -> None:
+    """The paper's waypoint-sum table (``summary.json`` / ``summary.md``) from the same evaluations."""
+    from momo_rl.evaluation.report import markdown_report, summary_from_metrics
+
+    summary = {}
+    for map_name in maps:
+        path = args.runs / map_name / "behaviour_eval" / "metrics.json"
+        summary[map_name] = summary_from_metrics(json.loads(path.read_text()), str(path))
+    (args.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    title = "Point open-loop planning metrics, the paper's protocol (queries outside the decoding support)"
+    (args.out / "summary.md").write_text(markdown_report(summary, title=title))
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--maps", default="four_obstacles,contour,apartment,two_routes,bypass")
@@ -252,6 +265,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     command = "python scripts/behaviour_report.py " + " ".join(sys.argv[1:] if argv is None else argv)
     (args.out / "behaviour.json").write_text(json.dumps(report["table"], indent=1))
+    write_paper_table(all_maps, args)
     (args.out / "behaviour_provenance.json").write_text(
         json.dumps({"command": command, "by_map": report["provenance"]}, indent=1)
     )
