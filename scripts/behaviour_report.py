@@ -30,6 +30,8 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("momo", "ivi_sa", "pca_sa", "vip_sa")
 FIGURES = (
@@ -125,6 +127,24 @@ def _closed(closed: dict[str, Any] | None, method: str) -> dict[str, Any]:
     return out
 
 
+def _collisions(m: dict[str, Any]) -> dict[str, Any]:
+    """Share of plan legs through an obstacle (mean over plans, seeds) and share of plans with such a leg.
+
+    Evaluations made before both were stored had only the second under "leg_collision_frac"; the first is
+    then the mean of the per-Δ leg shares they stored."""
+    summary = m["summary"]
+    if "plans_with_collision_frac" in summary:
+        return {
+            "leg_collision_frac": summary.get("leg_collision_frac"),
+            "plans_with_collision_frac": summary["plans_with_collision_frac"],
+        }
+    legs = [np.mean(list(s["path"]["leg_collision_by_delta"].values())) for s in m["seeds"]]
+    return {
+        "leg_collision_frac": float(np.mean(legs)),
+        "plans_with_collision_frac": summary.get("leg_collision_frac"),
+    }
+
+
 def method_entry(m: dict[str, Any], closed: dict[str, Any] | None, name: str) -> dict[str, Any]:
     """One method's row of behaviour.json from its metrics.json entry."""
     averaged = m["seed_averaged"]
@@ -137,7 +157,7 @@ def method_entry(m: dict[str, Any], closed: dict[str, Any] | None, name: str) ->
         "waypoint_rho": averaged["waypoint_cost"]["spearman_rho"],
         "waypoint_delta_c": averaged["waypoint_cost"]["delta_c"],
         "sse_ratio": m["summary"].get("sse_ratio"),
-        "leg_collision_frac": m["summary"].get("leg_collision_frac"),
+        **_collisions(m),
         "route_change_frac": m["summary"].get("route_change_frac"),
         "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
         "safe_route_frac_by_delta": safe,

@@ -215,7 +215,7 @@ def summarize_sse(
 
 SEED_METRICS = ("delta_c", "spearman_rho", "median_query_rho", "r_norm", "sse", "sse_ratio", "path_cvar_rho",
                 "path_cvar_median_query_rho", "path_delta_c", "path_r_norm", "path_cost_rho",
-                "leg_collision_frac", "route_change_frac")
+                "leg_collision_frac", "plans_with_collision_frac", "route_change_frac")
 
 
 def aggregate_seeds(

@@ -207,7 +207,8 @@ def seed_metrics(setup: OpenLoopSetup, r: MethodResult, reference: np.ndarray | 
     m["path_delta_c"] = path_cvar["delta_c"]
     m["path_r_norm"] = path_cvar["r_norm"]
     m["path_cost_rho"] = path_cost["spearman_rho"]
-    m["leg_collision_frac"] = float(np.mean(r.path["leg_collision"] > 0))
+    m["leg_collision_frac"] = float(np.mean(r.path["leg_collision"]))  # legs through an obstacle
+    m["plans_with_collision_frac"] = float(np.mean(r.path["leg_collision"] > 0))  # plans with one such leg
     if r.route_labels is not None:
         m["routes"] = route_summary(r.route_labels, list(setup.deltas))
         m["route_change_frac"] = m["routes"]["route_change_frac"]
