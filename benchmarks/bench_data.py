@@ -28,10 +28,10 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from bench_sampler import sampler_throughput  # the sibling benchmark (this folder is on sys.path)
 
 from momo_rl.config import REPO_ROOT, load_config, parse_config
 from momo_rl.data.dataset import load_dataset
-from momo_rl.data.sampler import sampler_throughput
 from momo_rl.envs import load_map
 from momo_rl.io import atomic_write_json
 from momo_rl.runs import describe_machine

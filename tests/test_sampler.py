@@ -16,7 +16,6 @@ from momo_rl.data.sampler import (
     VIPSampler,
     make_pair_buffer,
     sample_pairs,
-    sampler_throughput,
     truncated_geometric_pmf,
 )
 from momo_rl.data.synthetic import random_walk_transitions
@@ -154,6 +153,9 @@ def test_buffer_refuses_a_storage_smaller_than_the_trajectories(dataset):
 
 
 def test_throughput_helper_runs():
+    from momo_rl.runs import load_script
+
+    sampler_throughput = load_script("benchmarks/bench_sampler.py").sampler_throughput
     result = sampler_throughput(n_transitions=20_000, mean_length=50, batch_size=256, duration_s=0.05)
     assert result["fast_pairs_per_s"] > 0 and result["buffer_pairs_per_s"] > 0
 

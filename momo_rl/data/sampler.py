@@ -22,7 +22,6 @@ same pairs (same seed → same batches) without the replay-buffer machinery, for
 from __future__ import annotations
 
 import math
-import time
 from typing import Any
 
 import torch
@@ -36,7 +35,7 @@ from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
 from momo_rl.data.dataset import OfflineDataset
 
 __all__ = ["DiscountedFutureSampler", "PairSampler", "VIPSampler", "make_pair_buffer", "sample_pairs",
-           "sampler_throughput", "truncated_geometric_pmf"]
+           "truncated_geometric_pmf"]
 
 
 def truncated_geometric_pmf(gamma: float, n_options: int) -> Tensor:
@@ -304,56 +303,3 @@ class VIPSampler:
                 "goal": self.next_obs[goal], "delta": self.delta[t]}
 
     __call__ = sample
-
-
-def sampler_throughput(
-    dataset: OfflineDataset | None = None,
-    n_transitions: int = 3_000_000,
-    mean_length: int = 200,
-    batch_size: int = 256,
-    duration_s: float = 2.0,
-    device: str | torch.device = "cpu",
-    seed: int = 0,
-) -> dict[str, float]:
-    """Pairs per second of the fast path and of the TorchRL buffer form, after a short warm-up.
-
-    Without ``dataset`` it builds an in-memory one of ``n_transitions`` 4-D steps in trajectories of
-    uniform random length in [mean_length / 2, 3 · mean_length / 2] (no disk, no simulator).
-    """
-    if dataset is None:
-        g = torch.Generator().manual_seed(seed)
-        n_traj = 2 * n_transitions // mean_length
-        lengths = torch.randint(mean_length // 2, 3 * mean_length // 2 + 1, (n_traj,), generator=g)
-        lengths = lengths[: int((torch.cumsum(lengths, 0) <= n_transitions).sum())]
-        n = int(lengths.sum())
-        td = TensorDict({"observation": torch.randn(n, 4, generator=g),
-                         "delta": torch.rand(n, 1, generator=g)}, batch_size=[n])
-        traj = TensorDict({"start": torch.cumsum(lengths, 0) - lengths, "length": lengths},
-                          batch_size=[lengths.numel()])
-        dataset = OfflineDataset(td=td, traj=traj, meta={}, scaler=None, content_hash="")  # type: ignore[arg-type]
-    fast = PairSampler(dataset, batch_size, device=device, seed=seed)
-    buffer = make_pair_buffer(dataset, batch_size, device=device, seed=seed)
-    result = {"transitions": float(len(dataset)), "batch_size": float(batch_size)}
-    forms = (("fast_pairs_per_s", fast.sample), ("buffer_pairs_per_s", lambda: sample_pairs(buffer)))
-    for name, draw in forms:
-        for _ in range(20):
-            draw()
-        n_batches, start = 0, time.perf_counter()
-        while time.perf_counter() - start < duration_s:
-            for _ in range(50):
-                batch = draw()
-            n_batches += 50
-        if torch.device(device).type == "cuda":
-            batch["anchor"].sum().item()  # wait for the queued kernels
-        result[name] = n_batches * batch_size / (time.perf_counter() - start)
-    return result
-
-
-if __name__ == "__main__":  # python -m momo_rl.data.sampler [DATASET_DIR]: pairs/s at B = 256, as JSON
-    import json
-    import sys
-
-    from momo_rl.data.dataset import load_dataset
-
-    source = load_dataset(sys.argv[1], verify=False) if len(sys.argv) > 1 else None
-    print(json.dumps(sampler_throughput(source), indent=2))
