@@ -131,13 +131,12 @@ class EnvSpec:
         if a.shape != b.shape or a.dim() != 2 or a.shape[-1] != self.plan_dim:
             raise ValueError(f"segments need a, b of one shape [S, {self.plan_dim}], got "
                              f"{tuple(a.shape)}, {tuple(b.shape)}")
-        if not spacing > 0:
-            raise ValueError(f"spacing must be > 0, got {spacing}")
-        if a.shape[0] == 0:
+        from momo_rl.envs.costs import segment_points
+
+        points = segment_points(a, b, spacing)
+        if points.shape[0] == 0:
             return a.new_zeros(0)
-        k = int(torch.ceil((b - a).norm(dim=-1).max() / spacing).item()) + 1
-        t = torch.linspace(0.0, 1.0, max(k, 2), dtype=a.dtype, device=a.device)[None, :, None]
-        return self.clearance(a[:, None] + t * (b - a)[:, None]).amin(dim=1)
+        return self.clearance(points).amin(dim=1)
 
 
 _REGISTRY: dict[str, EnvSpec] = {}

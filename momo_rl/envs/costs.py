@@ -80,14 +80,22 @@ def segment_clearance(
     """
     if a.shape != b.shape or a.dim() != 2 or a.shape[-1] != 2:
         raise ValueError(f"segments need a, b of one shape [S, 2], got {tuple(a.shape)}, {tuple(b.shape)}")
+    points = segment_points(a, b, spacing)  # [S, k, 2]
+    if points.shape[0] == 0:
+        return a.new_zeros(0)
+    return obstacle_distance(points, grid_map).amin(dim=1)
+
+
+def segment_points(a: torch.Tensor, b: torch.Tensor, spacing: float = 0.05) -> torch.Tensor:
+    """[S, P], [S, P] -> [S, k, P]: points at most ``spacing`` apart on each segment a→b, both ends
+    included (k the same for every segment, set by the longest; k >= 2)."""
     if not spacing > 0:
         raise ValueError(f"spacing must be > 0, got {spacing}")
     if a.shape[0] == 0:
-        return a.new_zeros(0)
+        return a.new_zeros(0, 2, a.shape[-1])
     k = int(torch.ceil((b - a).norm(dim=-1).max() / spacing).item()) + 1
     t = torch.linspace(0.0, 1.0, max(k, 2), dtype=a.dtype, device=a.device)[None, :, None]
-    points = a[:, None] + t * (b - a)[:, None]  # [S, k, 2]
-    return obstacle_distance(points, grid_map).amin(dim=1)
+    return a[:, None] + t * (b - a)[:, None]
 
 
 def proximity_cost(distance: Array, theta: float) -> Array:

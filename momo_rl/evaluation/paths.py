@@ -159,12 +159,13 @@ def resample(
 
 def _leg_collisions(vertices: np.ndarray, geometry: PathGeometry, spacing: float) -> np.ndarray:
     """[P, V, d] -> [P] fraction of legs with a sample point (≤ ``spacing`` apart) inside an obstacle."""
-    a, b = vertices[:, :-1], vertices[:, 1:]
-    k = max(int(np.ceil(np.linalg.norm(b - a, axis=-1).max() / spacing)) + 1, 2)
-    t = np.linspace(0.0, 1.0, k)[None, None, :, None]
-    samples = a[:, :, None] + t * (b - a)[:, :, None]  # [P, V-1, k, d]
-    hit = _chunked(geometry.blocked, samples).any(-1)
-    return hit.mean(-1)
+    from momo_rl.envs.costs import segment_points
+
+    p, v, d = vertices.shape
+    legs = torch.as_tensor(vertices)
+    samples = segment_points(legs[:, :-1].reshape(-1, d), legs[:, 1:].reshape(-1, d), spacing)  # [L, k, d]
+    hit = _chunked(geometry.blocked, samples.numpy()).any(-1)
+    return hit.reshape(p, v - 1).mean(-1)
 
 
 def path_metrics(
