@@ -214,15 +214,14 @@ def _row(runner: _Runner, tracker: Any, layer: ExecutionLayer, result: Any, ivi_
 def _diagnostic(runner: _Runner, tracker: Any, results: dict[str, list[Any]]) -> dict[str, Any] | None:
     """The Δ-matched repair run as if it were a layer on MoMo's fixed Δ = 0.5 plans (it reads Δ labels)."""
     from momo_rl.planning.execution import DeltaMatchedRepair
-    from momo_rl.planning.refine import Demonstrations, RefineConfig
+    from momo_rl.planning.refine import RefineConfig
 
     setup = runner.setup
     if "momo" not in results or setup.dataset is None:
         return None
-    td = setup.dataset.td[setup.support]
-    demos = Demonstrations(td["observation"][:, runner.idx].float(), td["delta"].reshape(-1).float(),
-                           td["episode"].reshape(-1))
-    layer = DeltaMatchedRepair(demos, setup.grid_map, RefineConfig(goal_dims=(0, 1)))
+    # the layer sees plans in planning coordinates, so the passages are too
+    layer = DeltaMatchedRepair(setup.support_demonstrations(runner.idx), setup.grid_map,
+                               RefineConfig(goal_dims=tuple(range(len(runner.idx)))))
     fixed = runner.summary(runner.execute(tracker, layer, setup.queries.start,
                                           runner.fixed_plans(results["momo"][0].plans), setup.queries.goal),
                            len(setup.queries))

@@ -142,6 +142,19 @@ class OpenLoopSetup:
         self.geometry = self.geometry or map_geometry(self.grid_map)
         self.support = support_rows(len(self.dataset), self.max_support, self.seed,
                                     exclude=query_rows(self.dataset, self.queries))
+        # read from the held-out split once, shared by every method and seed
+        td = self.dataset.td[self.support]
+        self.support_obs = td["observation"].to(self.device, torch.float32)
+        self.support_delta = td["delta"].reshape(-1).to(self.device, torch.float32)
+        self._support_episode = td["episode"].reshape(-1)
+
+    def support_demonstrations(self, dims: Sequence[int] | None = None) -> Any:
+        """The support as ``Demonstrations`` (for the Δ-matched repair), all observation dims or ``dims``."""
+        from momo_rl.planning.refine import Demonstrations
+
+        obs = self.support_obs.cpu()
+        return Demonstrations(obs if dims is None else obs[:, list(dims)], self.support_delta.cpu(),
+                              self._support_episode)
 
 
 def waypoint_costs(setup: OpenLoopSetup, plans: np.ndarray) -> np.ndarray:
@@ -166,9 +179,7 @@ def plan_paths(setup: OpenLoopSetup, start: torch.Tensor, plans: np.ndarray, goa
 def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, targets: np.ndarray
                ) -> MethodResult:
     """Plans of every query (and route query) at every Δ, their costs, paths, SSE and route labels."""
-    support_obs = setup.dataset.td["observation"][setup.support].to(setup.device, torch.float32)
-    support_delta = setup.dataset.td["delta"][setup.support].reshape(-1).to(setup.device, torch.float32)
-    planner = MoMoPlanner(rep, support_obs, support_delta, setup.n_waypoints, knn=setup.knn,
+    planner = MoMoPlanner(rep, setup.support_obs, setup.support_delta, setup.n_waypoints, knn=setup.knn,
                           grid_map=setup.grid_map, device=setup.device)
     q = setup.queries.to(setup.device)
     plans = plan_on_grid(planner, q, setup.deltas)
@@ -180,7 +191,7 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
         sse=waypoint_sse(own, targets), sse_plans=own, path=plan_paths(setup, q.start, plans, q.goal),
     )
     if setup.routes is not None and len(setup.routes):
-        start, goal = route_observations(setup.routes, support_obs.shape[-1], setup.plan_index)
+        start, goal = route_observations(setup.routes, setup.support_obs.shape[-1], setup.plan_index)
         route_q = QuerySet(np.arange(len(start)), start.to(setup.device), goal.to(setup.device),
                            torch.zeros(len(start), device=setup.device), np.zeros(len(start)), setup.seed, 0)
         result.route_plans = plan_on_grid(planner, route_q, setup.deltas)
@@ -263,12 +274,10 @@ def retrieval_result(setup: OpenLoopSetup, ivi_result: MethodResult) -> MethodRe
     swapped for the held-out passage whose trajectory's Δ label best matches the query's preference
     (``DeltaMatchedRepair``). Its passages come from the support (query trajectories excluded)."""
     from momo_rl.planning.execution import DeltaMatchedRepair
-    from momo_rl.planning.refine import Demonstrations, RefineConfig
+    from momo_rl.planning.refine import RefineConfig
 
-    td = setup.dataset.td[setup.support]
-    demos = Demonstrations(td["observation"].float(), td["delta"].reshape(-1).float(),
-                           td["episode"].reshape(-1))
-    layer = DeltaMatchedRepair(demos, setup.grid_map, RefineConfig(goal_dims=tuple(setup.plan_index)))
+    layer = DeltaMatchedRepair(setup.support_demonstrations(), setup.grid_map,
+                               RefineConfig(goal_dims=tuple(setup.plan_index)))
 
     def repair(start: torch.Tensor, goal: torch.Tensor, plans: np.ndarray) -> np.ndarray:
         q, k = plans.shape[:2]
