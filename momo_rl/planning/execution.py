@@ -135,7 +135,8 @@ class GridDetour(ExecutionLayer):
                 if bad[leg]:
                     pieces.append(self._detour(plan[leg], plan[leg + 1]))
                 pieces.append(plan[leg + 1 : leg + 2])
-            out.append(torch.cat(pieces)[1:-1] if len(torch.cat(pieces)) > 2 else plan[-1:])
+            joined = torch.cat(pieces)
+            out.append(joined[1:-1] if len(joined) > 2 else plan[-1:])
         padded, lengths = pad_plans(out)
         return padded.to(waypoints.device, waypoints.dtype), lengths
 
