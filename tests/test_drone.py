@@ -212,3 +212,56 @@ def test_the_world_draws_as_a_top_view() -> None:
         assert len(ax.patches) == 3 and ax.get_xlim()[1] > DRONE.world_radius
     finally:
         plt.close(fig)
+
+
+def _polyline_clearance(points: np.ndarray) -> float:
+    spec = envs.get("drone")
+    a, b = torch.as_tensor(points[:-1]), torch.as_tensor(points[1:])
+    return float(spec.segment_clearance(a, b, spacing=0.01).min())
+
+
+@pytest.mark.parametrize("a, b", [((2.0, 0.0, 1.0), (-2.0, 0.1, 1.5)), ((0.9, 0.9, 1.0), (-1.2, -0.3, 0.8)),
+                                  ((0.7, 0.0, 1.0), (-0.1, 0.72, 1.0))])
+def test_the_drone_detour_goes_round_the_column(a: tuple, b: tuple) -> None:
+    from momo_rl.envs.drone import drone_detour
+
+    a, b = np.array(a), np.array(b)
+    assert _polyline_clearance(np.stack([a, b])) < 0.1  # through (or grazing) the column
+    detour = drone_detour(a, b)
+    assert len(detour) >= 1
+    path = np.concatenate([a[None], detour, b[None]])
+    assert _polyline_clearance(path) >= 0.15  # the vehicle's 0.06 m radius and a gap to spare
+    assert detour[:, 2].min() >= min(a[2], b[2]) - 1e-9 and detour[:, 2].max() <= max(a[2], b[2]) + 1e-9
+    # not a long way round: within 1.6× the straight distance
+    assert np.linalg.norm(np.diff(path, axis=0), axis=1).sum() <= 1.6 * np.linalg.norm(b - a) + 0.5
+
+
+def test_a_clear_leg_gets_no_detour() -> None:
+    from momo_rl.envs.drone import drone_detour
+
+    assert drone_detour(np.array([2.0, 0.0, 1.0]), np.array([2.0, 1.0, 1.2])).shape == (0, 3)
+
+
+def test_the_geometry_detour_layer_clears_blocked_legs_and_ignores_the_preference() -> None:
+    from momo_rl.planning.execution import GeometryDetour, check_preference_agnostic, make_layer
+
+    spec = envs.get("drone")
+    start = torch.tensor([[2.0, 0.0, 1.0], [2.0, 0.0, 1.0]], dtype=torch.float64)
+    goal = torch.tensor([[-2.0, 0.0, 1.0], [2.0, 2.0, 1.0]], dtype=torch.float64)
+    waypoints = torch.tensor([[[0.0, 1.5, 1.0], [0.0, -1.5, 1.0]],  # the middle leg crosses the column
+                              [[2.2, 0.7, 1.0], [2.2, 1.4, 1.0]]], dtype=torch.float64)  # clear plan
+    layer = make_layer("geometry_detour", None, spec=spec)
+    assert isinstance(layer, GeometryDetour)
+    out, lengths = layer(start, waypoints, goal, torch.tensor([0.0, 1.0]))
+    assert check_preference_agnostic(layer, start, waypoints, goal)
+    assert lengths[1] == 2 and torch.equal(out[1, :2], waypoints[1])  # a clear plan passes unchanged
+    before = _polyline_clearance(torch.cat([start[:1], waypoints[0], goal[:1]]).numpy())
+    after = _polyline_clearance(torch.cat([start[:1], out[0, : lengths[0]], goal[:1]]).numpy())
+    assert before < 0.0 and after >= 0.1
+
+
+def test_a_spec_without_a_detour_is_refused_by_the_layer() -> None:
+    from momo_rl.planning.execution import GeometryDetour
+
+    with pytest.raises(ValueError, match="offers no detour"):
+        GeometryDetour(envs.get("four_obstacles"))

@@ -72,6 +72,9 @@ class EnvSpec:
     world: Any = None  # the environment's own world object (a GridMap for Point)
     description: str = ""
     extras: dict[str, Any] = field(default_factory=dict)  # environment-specific constants
+    # (a [P], b [P]) -> points [k, P] that take the leg a→b round the world's obstacles (k = 0: leg is
+    # clear); used by the "geometry_detour" execution layer. None: the spec offers no such detour
+    detour: Callable[[Any, Any], Any] | None = None
 
     def __post_init__(self) -> None:
         if not self.name or not isinstance(self.name, str):

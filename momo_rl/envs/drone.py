@@ -179,6 +179,37 @@ def drone_clearance(p: Any, world: DroneWorld = DRONE) -> Any:
     return np.minimum(column, p[..., 2])
 
 
+def drone_detour(a: Any, b: Any, world: DroneWorld = DRONE, margin: float = 0.15,
+                 spacing: float = 0.25) -> np.ndarray:
+    """Points [k, 3] that take the leg a → b round the column instead of through it (k = 0 when the leg
+    already passes ``margin`` clear of it, vehicle radius included).
+
+    The shortest horizontal path round a disc of radius R = θ + vehicle radius + margin: the tangent from
+    a, the arc, the tangent to b, on the side of the smaller turn; the arc is sampled every ``spacing``
+    metres and its heights are interpolated between a's and b's. Only the world's geometry is used.
+    """
+    a, b = np.asarray(a, dtype=np.float64).reshape(3), np.asarray(b, dtype=np.float64).reshape(3)
+    radius = world.theta + world.vehicle_radius + margin
+    d = b[:2] - a[:2]
+    t = float(np.clip(-a[:2] @ d / max(float(d @ d), 1e-12), 0.0, 1.0))
+    if np.linalg.norm(a[:2] + t * d) >= radius:
+        return np.zeros((0, 3))
+    ra, rb = max(np.hypot(*a[:2]), radius), max(np.hypot(*b[:2]), radius)
+    phi_a, phi_b = np.arctan2(a[1], a[0]), np.arctan2(b[1], b[0])
+    turn = (phi_b - phi_a + np.pi) % (2 * np.pi) - np.pi  # the smaller turn, signed
+    side = 1.0 if turn >= 0 else -1.0
+    # the tangent points seen from a and from b; the arc between them (never negative)
+    reach_a, reach_b = np.arccos(radius / ra), np.arccos(radius / rb)
+    sweep = max(abs(turn) - reach_a - reach_b, 0.0)
+    if sweep > 0:
+        offset = reach_a + sweep * np.linspace(0.0, 1.0, int(np.ceil(sweep * radius / spacing)) + 1)
+    else:  # the tangents meet before the circle: one point on it that both ends see
+        offset = np.array([np.clip(abs(turn) / 2, abs(turn) - reach_b, reach_a)])
+    phi = phi_a + side * offset
+    z = a[2] + (b[2] - a[2]) * offset / max(abs(turn), 1e-12)
+    return np.stack([radius * np.cos(phi), radius * np.sin(phi), z], axis=-1)
+
+
 def drone_is_valid(p: Any, world: DroneWorld = DRONE) -> Any:
     """Inside the world (r ≤ world radius, 0 < z ≤ ceiling) and outside the column, by the vehicle radius."""
     p = _check_points(p)
@@ -349,4 +380,5 @@ def drone_spec(world: DroneWorld = DRONE) -> Any:
         world=world,
         description="Crazyflie 2-class quadrotor (MuJoCo) orbiting a column of radius θ",
         extras={"theta": world.theta, "observation_layout": OBS_LAYOUT},
+        detour=lambda a, b: drone_detour(a, b, world),
     )

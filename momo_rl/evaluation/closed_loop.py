@@ -38,7 +38,8 @@ from momo_rl.preference import check_delta
 
 __all__ = ["ClosedLoopConfig", "ClosedLoopInputs", "evaluate", "fixed_plan_rho", "summarize_closed_loop"]
 
-LAYERS = ("none", "grid_detour")
+LAYERS = ("none", "grid_detour", "geometry_detour")  # each path runs those its world supports
+GRID_LAYERS = ("none", "grid_detour")
 HEADLINE = ("spearman_delta_cvar", "min_success", "spearman_delta_steps", "spearman_delta_steps_censored",
             "control_fixed_plan_rho", "control_ivi_delta_c")
 
@@ -46,7 +47,7 @@ HEADLINE = ("spearman_delta_cvar", "min_success", "spearman_delta_steps", "spear
 @dataclass
 class ClosedLoopConfig:
     trackers: list[str] = field(default_factory=list)  # SAC checkpoints, [NAME=]PATH; "pd" always runs
-    layers: tuple[str, ...] = LAYERS  # execution layers (momo_rl.planning.execution), each with controls
+    layers: tuple[str, ...] = GRID_LAYERS  # execution layers (momo_rl.planning.execution), each with controls
     methods: tuple[str, ...] = ("momo", "ivi", "retrieval")  # those present in the open loop are run
     rollout: RolloutConfig = field(default_factory=RolloutConfig)
     control_delta: float = 0.5  # the fixed-plan control executes each query's plan made at this Δ
@@ -243,7 +244,7 @@ def evaluate(inputs: ClosedLoopInputs, cfg: ClosedLoopConfig) -> dict[str, Any]:
     report: dict[str, Any] = {"protocol": _protocol(cfg, setup, sources, methods), "methods": {}}
     tic = time.perf_counter()
     for tname, tracker in trackers.items():
-        for lname in cfg.layers:
+        for lname in [name for name in cfg.layers if name in GRID_LAYERS]:  # geometry_detour: spec worlds
             layer = make_layer(lname, setup.grid_map)
             ivi_row = None
             for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control

@@ -10,7 +10,9 @@ dataset labels are made of) and contact with the column or the floor are recorde
 Point closed loop's :class:`~momo_rl.evaluation.rollouts.Rollouts` (realised CVaR_α, success, steps).
 
 :func:`evaluate_spec_closed_loop` runs each chosen method's plans as decoded (no execution layer: the
-grid-map layers need an occupancy grid), with the same controls as the Point closed loop: the fixed plan
+grid-map layers need an occupancy grid) and through ``geometry_detour`` when the spec offers a detour
+(the Drone: tangents and an arc round the column; ``momo_rl.planning.execution.GeometryDetour``), each with
+the same controls as the Point closed loop: the fixed plan
 (each query's Δ = 0.5 plan executed at every Δ; ``fixed_plan_rho``) and IvI's ΔC of realised CVaR.
 """
 
@@ -27,6 +29,7 @@ import torch
 from momo_rl.data.cvar import cvar
 from momo_rl.evaluation.closed_loop import ClosedLoopConfig, fixed_plan_rho, summarize_closed_loop
 from momo_rl.evaluation.rollouts import RolloutConfig, Rollouts
+from momo_rl.planning.execution import ExecutionLayer, make_layer
 
 __all__ = ["SPEC_ROLLOUTS", "evaluate_spec_closed_loop", "roll_out_drone", "rollout_function"]
 
@@ -112,22 +115,55 @@ def rollout_function(spec: Any) -> Callable[..., Rollouts]:
                          f"(known: {', '.join(sorted(SPEC_ROLLOUTS))})") from None
 
 
-def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig) -> dict[str, Any]:
-    """Plans [Q, K, n, obs_dim] of the setup's queries at its K Δ, flown and summarised per Δ."""
+def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer
+             ) -> dict[str, Any]:
+    """Plans [Q, K, n, obs_dim] of the setup's queries at its K Δ, through ``layer``, flown and summarised
+    per Δ."""
     idx = list(setup.plan_index)
     q, k = plans.shape[:2]
     start = np.repeat(setup.queries.start[:, idx].cpu().double().numpy(), k, 0)
     goal = np.repeat(setup.queries.goal[:, idx].cpu().double().numpy(), k, 0)
-    r = rollout_function(spec)(spec, start, plans[..., idx].reshape(q * k, plans.shape[2], -1), goal,
-                               cfg.rollout)
+    preference = torch.as_tensor(np.tile(np.asarray(setup.deltas, dtype=np.float64), q))
+    decoded = torch.as_tensor(plans[..., idx].reshape(q * k, plans.shape[2], -1))
+    waypoints, _ = layer(torch.as_tensor(start), decoded, torch.as_tensor(goal), preference)
+    r = rollout_function(spec)(spec, start, waypoints.double().numpy(), goal, cfg.rollout)
     s = summarize_closed_loop(r, q, list(setup.deltas), n_boot=cfg.bootstrap, seed=cfg.seed)
     s["wall_s"] = round(r.wall_s, 2)
     return s
 
 
+def spec_layers(spec: Any, names: tuple[str, ...]) -> tuple[dict[str, ExecutionLayer], dict[str, str]]:
+    """The execution layers of ``names`` this spec can run, and why each other one is skipped."""
+    layers: dict[str, ExecutionLayer] = {}
+    skipped: dict[str, str] = {}
+    for name in names:
+        if name == "grid_detour":
+            skipped[name] = "needs an occupancy grid (Point maps)"
+        elif name == "geometry_detour" and spec.detour is None:
+            skipped[name] = f"environment {spec.name!r} offers no detour (EnvSpec.detour)"
+        else:
+            layers[name] = make_layer(name, None, spec=spec)
+    return layers, skipped
+
+
 def _fixed_plans(plans: np.ndarray, deltas: list[float], control_delta: float) -> np.ndarray:
     j = int(np.argmin(np.abs(np.asarray(deltas) - control_delta)))
     return np.repeat(plans[:, j : j + 1], plans.shape[1], axis=1)
+
+
+def _layer_row(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer,
+               ivi_row: dict[str, Any] | None) -> dict[str, Any]:
+    """One method's plans through one layer, with the fixed-plan control and IvI's ΔC beside it."""
+    deltas = list(setup.deltas)
+    row = _execute(spec, setup, plans, cfg, layer)
+    fixed = _execute(spec, setup, _fixed_plans(plans, deltas, cfg.control_delta), cfg, layer)
+    row["control_fixed_plan_rho"] = fixed_plan_rho(fixed, deltas)
+    row["control_fixed_plan"] = {"spearman_delta_cvar": fixed["spearman_delta_cvar"],
+                                 "min_success": fixed["min_success"],
+                                 "realized_cvar_by_delta": {d: v["mean"] for d, v in
+                                                            fixed["realized_cvar"]["by_delta"].items()}}
+    row["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
+    return row
 
 
 def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any]], cfg: ClosedLoopConfig
@@ -138,26 +174,22 @@ def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any
     deltas = list(setup.deltas)
     methods = [m for m in cfg.methods if m in results]
     report: dict[str, Any] = {"methods": {}}
-    tic, ivi_row = time.perf_counter(), None
-    for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control
-        plans = results[method][0].plans
-        row = _execute(spec, setup, plans, cfg)
-        fixed = _execute(spec, setup, _fixed_plans(plans, deltas, cfg.control_delta), cfg)
-        row["control_fixed_plan_rho"] = fixed_plan_rho(fixed, deltas)
-        row["control_fixed_plan"] = {"spearman_delta_cvar": fixed["spearman_delta_cvar"],
-                                     "min_success": fixed["min_success"],
-                                     "realized_cvar_by_delta": {d: v["mean"] for d, v in
-                                                                fixed["realized_cvar"]["by_delta"].items()}}
-        if method == "ivi":
-            ivi_row = row
-        row["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
-        report["methods"][method] = {TRACKER: {"none": row}}
+    tic = time.perf_counter()
+    layers, skipped = spec_layers(spec, tuple(cfg.layers))
+    for lname, layer in layers.items():
+        ivi_row = None
+        for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control
+            row = _layer_row(spec, setup, results[method][0].plans, cfg, layer, ivi_row)
+            if method == "ivi":
+                ivi_row = row
+                row["control_ivi_delta_c"] = row["realized_cvar"]["delta_change"]
+            report["methods"].setdefault(method, {}).setdefault(TRACKER, {})[lname] = row
     report["protocol"] = {
         **dataclasses.asdict(cfg.rollout), "env": spec.name, "queries": len(setup.queries), "deltas": deltas,
         "trackers": {TRACKER: "the spec's reference tracker (Drone: Lee SE(3) controller + waypoint "
                               "follower)"},
-        "layers": ["none"], "methods": methods,
-        "skipped": {"grid_detour": "needs an occupancy grid", "sac": "no SAC tracker for this env here"},
+        "layers": list(layers), "methods": methods,
+        "skipped": {**skipped, "sac": "no SAC tracker for this env here"},
         "controls": f"fixed plan: each query's Δ = {cfg.control_delta} plan at every Δ; ivi: IvI's plans",
         "costs": "δ (the spec's cost) of the state reached at each step, up to arrival (or max_steps)",
     }

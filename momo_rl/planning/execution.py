@@ -12,6 +12,9 @@ IvI controls that would expose a layer adding a preference of its own.
   to an obstacle is replaced by the shortest 8-connected path on the occupancy grid between the cells of
   its two ends (no corner cutting), shortened by keeping only the cell centres needed to stay
   ``pull_clearance`` clear. It uses the map, never a Δ label or the preference.
+* :class:`GeometryDetour` (``"geometry_detour"``): a leg that comes closer than ``clearance`` to an
+  obstacle gets the environment's own detour points (``EnvSpec.detour``; the Drone: tangents and an arc
+  round the column). It uses the world's geometry, never a Δ label or the preference.
 * :class:`DeltaMatchedRepair` (``reads_preference = True``): the earlier repair that swaps blocked legs
   for held-out passages chosen by their trajectories' Δ labels (``momo_rl.planning.refine``). It reads
   the preference by design, so it is not an execution layer but the "retrieval" baseline.
@@ -29,7 +32,7 @@ from momo_rl.envs.costs import segment_clearance
 from momo_rl.planning.refine import Demonstrations, RefineConfig, refine_plans
 
 __all__ = ["AsDecoded", "DeltaMatchedRepair", "ExecutionLayer", "GridDetour", "check_preference_agnostic",
-           "make_layer", "pad_plans"]
+           "GeometryDetour", "make_layer", "pad_plans"]
 
 
 class ExecutionLayer:
@@ -158,17 +161,24 @@ class DeltaMatchedRepair(ExecutionLayer):
         return out.waypoints.to(waypoints.device, waypoints.dtype), out.lengths
 
 
-def make_layer(name: str, grid_map: Any, demonstrations: Demonstrations | None = None) -> ExecutionLayer:
-    """``"none"`` | ``"grid_detour"`` | ``"delta_matched_repair"`` (needs demonstrations in plan coords)."""
+def make_layer(name: str, grid_map: Any, demonstrations: Demonstrations | None = None,
+               spec: Any = None) -> ExecutionLayer:
+    """``"none"`` | ``"grid_detour"`` (a Point map) | ``"geometry_detour"`` (a spec with a detour) |
+    ``"delta_matched_repair"`` (needs demonstrations in plan coords)."""
     if name == "none":
         return AsDecoded()
+    if name == "geometry_detour":
+        if spec is None:
+            raise ValueError("geometry_detour needs an environment spec")
+        return GeometryDetour(spec)
     if name == "grid_detour":
         return GridDetour(grid_map)
     if name == "delta_matched_repair":
         if demonstrations is None:
             raise ValueError("delta_matched_repair needs demonstrations")
         return DeltaMatchedRepair(demonstrations, grid_map)
-    raise ValueError(f"unknown execution layer {name!r}: none | grid_detour | delta_matched_repair")
+    raise ValueError(f"unknown execution layer {name!r}: none | grid_detour | geometry_detour | "
+                     "delta_matched_repair")
 
 
 def check_preference_agnostic(layer: ExecutionLayer, start: Tensor, waypoints: Tensor, goal: Tensor,
@@ -176,3 +186,36 @@ def check_preference_agnostic(layer: ExecutionLayer, start: Tensor, waypoints: T
     """True when the layer's output for these plans is bit-identical at every preference."""
     outs = [layer(start, waypoints, goal, torch.full((start.shape[0],), p)) for p in preferences]
     return all(torch.equal(o[0], outs[0][0]) and torch.equal(o[1], outs[0][1]) for o in outs[1:])
+
+
+class GeometryDetour(ExecutionLayer):
+    """Blocked legs -> the environment's own detour round its obstacles (``EnvSpec.detour``), e.g. the
+    Drone's tangent-and-arc path round the column. Uses the world's geometry only, never Δ."""
+
+    name = "geometry_detour"
+
+    def __init__(self, spec: Any, clearance: float = 0.1) -> None:
+        if spec.detour is None:
+            raise ValueError(f"environment {spec.name!r} offers no detour (EnvSpec.detour is None)")
+        if not clearance >= 0:
+            raise ValueError(f"clearance must be >= 0 metres, got {clearance}")
+        self.spec, self.clearance = spec, clearance
+
+    def _join(self, plan: Tensor, blocked: Tensor) -> Tensor:
+        """One plan (start, waypoints, goal) with the spec's detour points inserted in its blocked legs."""
+        pieces = [plan[:1]]
+        for leg in range(len(plan) - 1):
+            if blocked[leg]:
+                detour = np.asarray(self.spec.detour(plan[leg].numpy(), plan[leg + 1].numpy()))
+                pieces.append(torch.as_tensor(detour, dtype=plan.dtype).reshape(-1, plan.shape[-1]))
+            pieces.append(plan[leg + 1 : leg + 2])
+        return torch.cat(pieces)
+
+    def apply(self, start, waypoints, goal, preference):
+        plans = torch.cat([start[:, None], waypoints, goal[:, None]], dim=1).double().cpu()
+        g = plans.shape[-1]
+        a, b = plans[:, :-1].reshape(-1, g), plans[:, 1:].reshape(-1, g)
+        blocked = (self.spec.segment_clearance(a, b) < self.clearance).reshape(len(plans), -1)
+        out = [self._join(plan, bad) if bool(bad.any()) else plan for plan, bad in zip(plans, blocked)]
+        padded, lengths = pad_plans([joined[1:-1] for joined in out])
+        return padded.to(waypoints.device, waypoints.dtype), lengths
