@@ -10,9 +10,10 @@ types and rejects unknown keys, so a typo is an error that names the key, never 
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import subprocess
-from collections.abc import Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -65,8 +66,10 @@ def split_argv(argv: Sequence[str]) -> tuple[list[str], list[str]]:
     return files, overrides
 
 
-def load_config(schema: type[T], files: Sequence[str | Path] = (), overrides: Sequence[str] = ()) -> T:
-    """Merge ``schema`` defaults, YAML ``files`` and dotted ``overrides`` into a validated dataclass."""
+def load_config(schema: type[T], files: Sequence[str | Path] = (), overrides: Sequence[str] = (),
+                values: Mapping[str, Any] | None = None) -> T:
+    """Merge ``schema`` defaults, YAML ``files``, dotted ``overrides`` and then ``values`` (a nested dict of
+    already-typed values, e.g. an entry point's explicit flags) into a validated dataclass."""
     import yaml
 
     cfg = OmegaConf.structured(schema)
@@ -75,6 +78,8 @@ def load_config(schema: type[T], files: Sequence[str | Path] = (), overrides: Se
             cfg = OmegaConf.merge(cfg, _load_yaml(Path(f)))
         if overrides:
             cfg = OmegaConf.merge(cfg, OmegaConf.from_dotlist(list(overrides)))
+        if values:
+            cfg = OmegaConf.merge(cfg, OmegaConf.create(dict(values)))
         obj = OmegaConf.to_object(cfg)
     except OmegaConfBaseException as e:
         raise ConfigError(_describe(e)) from e
@@ -123,6 +128,58 @@ def parse_config(schema: type[T], argv: Sequence[str] | None = None) -> T:
         raise SystemExit(0)
     files, overrides = split_argv(argv)
     return load_config(schema, files, overrides)
+
+
+def split_flags(parser: argparse.ArgumentParser, argv: Sequence[str]) -> tuple[list[str], list[str]]:
+    """Separate an argparse command line into its flags (with their values) and ``key=value`` overrides.
+
+    A token is a flag's value when it follows a flag that takes one (or a run of them after an ``nargs="+"``
+    flag such as ``--checkpoints a=x b=y``), so a flag's ``name=PATH`` value is never taken for an override;
+    any other token holding ``=`` is an override."""
+    counts: dict[str, Any] = {opt: a.nargs for a in parser._actions for opt in a.option_strings}
+    flags: list[str] = []
+    overrides: list[str] = []
+    pending, greedy = 0, False
+    for token in argv:
+        if token.startswith("-") and not _is_number(token):
+            name, has_value, _ = token.partition("=")
+            matches = [opt for opt in counts if opt.startswith(name)]  # argparse accepts unique prefixes
+            nargs = counts.get(name, counts[matches[0]] if len(matches) == 1 else 0)
+            pending = 1 if nargs is None and not has_value else (nargs if isinstance(nargs, int) else 0)
+            greedy = nargs in ("+", "*") and not has_value
+            flags.append(token)
+        elif pending or greedy:
+            flags.append(token)
+            pending = max(pending - 1, 0)
+        elif "=" in token:
+            overrides.append(token)
+        else:
+            flags.append(token)  # argparse reports it
+    return flags, overrides
+
+
+def _is_number(token: str) -> bool:
+    try:
+        float(token)
+    except ValueError:
+        return False
+    return True
+
+
+def parse_flags(schema: type[T], parser: argparse.ArgumentParser, argv: Sequence[str],
+                flag_values: Callable[[argparse.Namespace], Mapping[str, Any]]) -> T:
+    """An entry point whose argparse flags are a thin layer over a config dataclass.
+
+    ``parser`` must be built with ``argument_default=argparse.SUPPRESS`` (only the flags given appear) and
+    have a repeatable ``--config FILE`` flag; ``flag_values`` maps the given flags to config keys (a nested
+    dict). Precedence: the schema's defaults < ``--config`` files (in order) < ``key=value`` overrides <
+    explicit flags."""
+    flags, overrides = split_flags(parser, argv)
+    namespace = parser.parse_args(flags)
+    files = getattr(namespace, "config", [])
+    if hasattr(namespace, "config"):
+        del namespace.config
+    return load_config(schema, files, overrides, flag_values(namespace))
 
 
 def config_help(schema: type, doc: str | None = None) -> str:

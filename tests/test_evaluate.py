@@ -155,6 +155,10 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     proto = metrics["protocol"]
     assert proto["deltas"] == pytest.approx([0, 0.25, 0.5, 0.75, 1]) and proto["n_waypoints"] == 8
     assert proto["queries"] == 6 and proto["map"] == MAP
+    # the resolved EvaluateConfig, every option (defaults included)
+    config = proto["config"]
+    assert (config["queries"], config["seed"], config["delta"], config["knn"]) == (6, 3, "0..1:5", 1)
+    assert config["ivi"] == [str(workspace["ivi"])] and config["closed_loop"]["enabled"] is False
     for name, m in metrics["methods"].items():
         seed0 = m["seeds"][0]
         assert len(seed0["cost_by_delta"]) == 5
@@ -207,6 +211,19 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
     assert momo["summary"]["seeds"] == 2 and len(momo["seeds"]) == 2
     assert momo["seeds"][0]["delta_c"] == momo["seeds"][1]["delta_c"]  # same weights, same queries
     assert "sse_ratio" not in momo["summary"]  # no --ivi given
+
+
+def test_a_config_file_runs_as_the_flags_do(workspace, tmp_path) -> None:
+    """``--config FILE`` + ``key=value`` drive the whole command as the equivalent flags do."""
+    flags = "--checkpoint {momo} --dataset {data} --delta 0,1 --queries 3 --waypoints 4 --bootstrap 10"
+    assert cli(workspace, f"{flags} --plot-queries 0", "--out", str(tmp_path / "flags")) == 0
+    config = tmp_path / "eval.yaml"
+    config.write_text(f"checkpoint: [{workspace['momo']}]\ndataset: {workspace['data']}\ndelta: 0,1\n"
+                      "queries: 3\nwaypoints: 4\nplot_queries: 0\n")
+    assert main(["--config", str(config), "bootstrap=10", f"out={tmp_path / 'keys'}"]) == 0
+    by_flags, by_keys = (strict_json(tmp_path / name / "metrics.json") for name in ("flags", "keys"))
+    assert by_keys["methods"] == by_flags["methods"]
+    assert {**by_keys["protocol"]["config"], "out": None} == {**by_flags["protocol"]["config"], "out": None}
 
 
 @pytest.mark.parametrize(

@@ -18,14 +18,18 @@ over seeds). ``--ivi`` checkpoints are the reference of the waypoint-SSE ratio (
 Writes, atomically, ``OUT/metrics.json`` (protocol, per-method per-seed metrics, the paper's table),
 ``OUT/plans.npz`` (every decoded plan) and the PNG plots. ``--closed-loop`` hands the same context to
 ``momo_rl.evaluation.closed_loop.evaluate`` (the tracker work) and stores its result under
-``"closed_loop"``; that module may add its own flags through ``add_arguments(parser)``.
+``"closed_loop"``.
+
+The flags are a thin layer over :class:`~momo_rl.evaluation.config.EvaluateConfig`, the project's config
+convention: ``evaluate --config FILE key=value ...`` sets the same options (``queries=30``,
+``closed_loop.enabled=true``), explicit flags win over both, and metrics.json records the resolved config
+under ``protocol.config``.
 """
 
 from __future__ import annotations
 
 import argparse
 import math
-import re
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -35,137 +39,61 @@ import numpy as np
 
 # torch, the checkpoint loader and the simulator are imported where they are used, so that a bad flag is
 # answered before seconds of imports
+from momo_rl.config import ConfigError, config_help, parse_flags, to_dict
+from momo_rl.evaluation.config import (  # noqa: F401  (EvaluationError, parse_deltas: this module's API)
+    ROLLOUT_FIELDS,
+    ClosedLoopOptions,
+    EvaluateConfig,
+    EvaluationError,
+    parse_deltas,
+    parse_named,
+    split_list,
+)
 from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
-from momo_rl.preference import check_delta
 from momo_rl.runs import configure_torch, describe_machine
 
-DEFAULT_RANGE_POINTS = 11
 PROGRAM = "evaluate"  # the name in the output folder's ownership marker
 
 
-class EvaluationError(ValueError):
-    """Bad input to ``evaluate``: printed as one clear line, exit status 2."""
-
-
-def parse_deltas(spec: str) -> list[float]:
-    """``"0.3"`` → [0.3]; ``"0,0.5,1"`` → [0, 0.5, 1]; ``"0..1"`` → 11 values; ``"0..1:21"`` → 21 values.
-
-    Values are sorted; every value must be a number in [0, 1], and a repeated value is an error.
-    """
-    spec = spec.strip()
-
-    def number(text: str) -> float:
-        try:
-            v = float(text)
-        except ValueError:
-            raise EvaluationError(f"--delta {spec!r}: {text.strip()!r} is not a number") from None
-        try:
-            check_delta(v)
-        except ValueError as e:
-            raise EvaluationError(f"--delta {spec!r}: {e}") from None
-        return v
-
-    if ".." in spec:
-        lo_text, rest = spec.split("..", 1)
-        hi_text, _, count_text = rest.partition(":")
-        lo, hi = number(lo_text), number(hi_text)
-        count = DEFAULT_RANGE_POINTS
-        if count_text:
-            try:
-                count = int(count_text)
-            except ValueError:
-                raise EvaluationError(
-                    f"--delta {spec!r}: the number of points {count_text!r} is not an int"
-                ) from None
-        if count < 2:
-            raise EvaluationError(f"--delta {spec!r}: a range needs at least 2 points, got {count}")
-        if not lo < hi:
-            raise EvaluationError(f"--delta {spec!r}: a range needs start < end, got {lo} .. {hi}")
-        values = np.linspace(lo, hi, count).tolist()
-    else:
-        parts = [p for p in spec.split(",")]
-        if not spec or any(not p.strip() for p in parts):
-            raise EvaluationError(
-                f"--delta {spec!r}: expected a value, a list like 0,0.5,1 or a range like 0..1"
-            )
-        values = [number(p) for p in parts]
-        if len({round(v, 10) for v in values}) < len(values):  # ρ would be NaN on a merged grid
-            raise EvaluationError(f"--delta {spec!r}: a Δ value is repeated (give each value once)")
-    return sorted({round(v, 10) for v in values})
-
-
-def parse_named(items: Sequence[str]) -> list[tuple[str, str]]:
-    """``["momo=runs/a", "ivi=runs/b"]`` → [("momo", "runs/a"), ("ivi", "runs/b")]."""
-    out = []
-    for item in items:
-        name, sep, path = item.partition("=")
-        if not sep or not name.strip() or not path.strip():
-            raise EvaluationError(f"--checkpoints expects name=PATH entries, got {item!r}")
-        if not re.fullmatch(r"[A-Za-z0-9_.-]+", name.strip()):
-            raise EvaluationError(f"--checkpoints: method name {name!r} may only use letters, digits, _ . -")
-        out.append((name.strip(), path.strip()))
-    return out
-
-
 def build_parser() -> argparse.ArgumentParser:
-    """The command's parser (open loop and closed loop flags)."""
+    """The command's flags (open loop and closed loop): a thin layer over :class:`EvaluateConfig`.
+
+    Only the flags given are set (``argument_default=SUPPRESS``), so they override ``--config`` files and
+    ``key=value``; the defaults are :class:`EvaluateConfig`'s."""
     p = argparse.ArgumentParser(
         prog="evaluate",
         description="Open-loop planning metrics (ΔC, ρ, R_norm, waypoint SSE) and plots.",
-        epilog=__doc__,
+        epilog=f"{__doc__}\n{CONFIG_USAGE}\n\n{config_help(EvaluateConfig)}",
         formatter_class=argparse.RawDescriptionHelpFormatter,
+        argument_default=argparse.SUPPRESS,
     )
-    p.add_argument(
-        "--checkpoint",
-        action="append",
-        default=[],
-        metavar="PATH",
-        help="a representation checkpoint (file or run dir); named by its kind; repeatable",
-    )
-    p.add_argument(
-        "--checkpoints",
-        nargs="+",
-        action="extend",
-        default=[],
-        metavar="NAME=PATH",
-        help="named checkpoints; a repeated name = several training seeds of one method",
-    )
-    p.add_argument(
-        "--ivi",
-        action="append",
-        default=[],
-        metavar="PATH",
-        help="IvI checkpoint(s): reference of the waypoint-SSE ratio; repeatable (seeds)",
-    )
-    p.add_argument(
-        "--dataset",
-        required=True,
-        metavar="DIR",
-        help="dataset directory; its held-out split is the decoding support and query source",
-    )
-    p.add_argument("--map", default=None, help="map name or YAML path (default: the dataset's metadata)")
-    p.add_argument(
-        "--delta", default="0..1", metavar="SPEC", help="0.3 | 0,0.5,1 | 0..1 | 0..1:21 (default 0..1)"
-    )
-    p.add_argument("--queries", type=int, default=100, help="number of start-goal queries (default 100)")
-    p.add_argument("--seed", type=int, default=0, help="seed of the query set and the bootstrap (default 0)")
-    p.add_argument("--waypoints", type=int, default=12, help="waypoints per plan (default 12, as the paper)")
-    p.add_argument("--knn", type=int, default=1, help="decode each waypoint to the mean of its k nearest")
-    p.add_argument("--bootstrap", type=int, default=1000, help="bootstrap resamples for the CIs")
-    p.add_argument(
-        "--max-support",
-        type=int,
-        default=None,
-        metavar="N",
-        help="decode among a seeded random subset of N held-out states (default: all of them)",
-    )
-    p.add_argument("--plot-queries", type=int, default=4, help="queries drawn in the plan plots")
-    p.add_argument("--routes", default=None, metavar="FILE|none",
+    p.add_argument("--config", action="append", metavar="FILE",
+                   help="a YAML file of EvaluateConfig keys; repeatable (later files win)")
+    p.add_argument("--checkpoint", action="append", metavar="PATH",
+                   help="a representation checkpoint (file or run dir); named by its kind; repeatable")
+    p.add_argument("--checkpoints", nargs="+", action="extend", metavar="NAME=PATH",
+                   help="named checkpoints; a repeated name = several training seeds of one method")
+    p.add_argument("--ivi", action="append", metavar="PATH",
+                   help="IvI checkpoint(s): reference of the waypoint-SSE ratio; repeatable (seeds)")
+    p.add_argument("--dataset", metavar="DIR",
+                   help="required: dataset directory; its held-out split is the decoding support and query "
+                        "source")
+    p.add_argument("--map", help="map name or YAML path (default: the dataset's metadata)")
+    p.add_argument("--delta", metavar="SPEC", help="0.3 | 0,0.5,1 | 0..1 | 0..1:21 (default 0..1)")
+    p.add_argument("--queries", type=int, help="number of start-goal queries (default 100)")
+    p.add_argument("--seed", type=int, help="seed of the query set and the bootstrap (default 0)")
+    p.add_argument("--waypoints", type=int, help="waypoints per plan (default 12, as the paper)")
+    p.add_argument("--knn", type=int, help="decode each waypoint to the mean of its k nearest (default 1)")
+    p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
+    p.add_argument("--max-support", type=int, metavar="N",
+                   help="decode among a seeded random subset of N held-out states (default: all of them)")
+    p.add_argument("--plot-queries", type=int, help="queries drawn in the plan plots (default 4)")
+    p.add_argument("--routes", metavar="FILE|none",
                    help="route-choice queries (default: configs/routes/<map>.yaml when it exists; none: off)")
-    p.add_argument("--device", default="cpu")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's choice)")
+    p.add_argument("--device", help="torch device (default cpu)")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     p.add_argument("--no-verify", action="store_true", help="skip re-hashing the dataset files")
-    p.add_argument("--out", required=True, metavar="DIR", help="output directory (refused if it exists)")
+    p.add_argument("--out", metavar="DIR", help="required: output directory (refused if it exists)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing --out directory")
     p.add_argument("--closed-loop", action="store_true",
                    help="also execute the plans in the simulator (momo_rl.evaluation.closed_loop)")
@@ -173,15 +101,19 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+CONFIG_USAGE = """\
+Every flag is also a config key (momo_rl/evaluation/config.py): evaluate --config FILE [--config FILE ...]
+[key=value ...] [flags]. Precedence: defaults < --config files (in order) < key=value < explicit flags."""
+
 def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("closed loop (--closed-loop)")
-    g.add_argument("--tracker", action="append", default=[], metavar="[NAME=]PATH",
+    g.add_argument("--tracker", action="append", metavar="[NAME=]PATH",
                    help="SAC tracker checkpoint (train_tracker.py run dir or tracker.pt); repeatable. "
                         "The PD controller is always evaluated too, as 'pd'")
-    g.add_argument("--layers", default="none,grid_detour", metavar="LIST",
+    g.add_argument("--layers", metavar="LIST",
                    help="execution layers between planner and tracker, each reported with its controls: "
                         "none (as decoded), grid_detour (default: both)")
-    g.add_argument("--closed-loop-methods", default="momo,ivi,retrieval", metavar="LIST",
+    g.add_argument("--closed-loop-methods", metavar="LIST",
                    help="methods whose plans are executed (those present; default momo,ivi,retrieval)")
     numeric = (
         ("--switch-radius", float, "metres: next waypoint inside this distance"),
@@ -190,28 +122,49 @@ def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
         ("--max-steps", int, "step budget per rollout"),
         ("--lookahead", float, "metres: feed the tracker a carrot at most this far towards its waypoint"),
     )
-    for flag, kind, help_text in numeric:  # each flag's dest is the RolloutConfig field it sets; None
-        g.add_argument(flag, type=kind, default=None,  # keeps RolloutConfig's default (no torch import here)
+    for flag, kind, help_text in numeric:  # each flag's dest is the RolloutConfig field it sets; unset
+        g.add_argument(flag, type=kind,  # keeps RolloutConfig's default (no torch import here)
                        help=f"{help_text} (default: RolloutConfig's)")
 
 
-def closed_loop_config(args: argparse.Namespace, alpha: float) -> Any:
-    """The typed closed-loop config the flags describe."""
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The config keys the given flags set (a nested dict for :func:`momo_rl.config.load_config`)."""
+    given = dict(vars(flags))
+    closed: dict[str, Any] = {name: given.pop(name) for name in ROLLOUT_FIELDS if name in given}
+    if given.pop("closed_loop", False):
+        closed["enabled"] = True
+    if "tracker" in given:
+        closed["tracker"] = given.pop("tracker")
+    if "layers" in given:
+        closed["layers"] = split_list(given.pop("layers"))
+    if "closed_loop_methods" in given:
+        closed["methods"] = split_list(given.pop("closed_loop_methods"))
+    if given.pop("no_verify", False):
+        given["verify"] = False
+    return {**given, **({"closed_loop": closed} if closed else {})}
+
+
+def parse_args(argv: Sequence[str]) -> EvaluateConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`EvaluateConfig`;
+    a bad value is an ``EvaluationError``, an unknown key or a mistyped value a ``ConfigError``."""
+    return parse_flags(EvaluateConfig, build_parser(), argv, flag_values)
+
+
+def closed_loop_config(cfg: EvaluateConfig, alpha: float) -> Any:
+    """The typed closed-loop config (``momo_rl.evaluation.closed_loop``) of ``cfg.closed_loop``."""
     from momo_rl.evaluation.closed_loop import ClosedLoopConfig
     from momo_rl.evaluation.rollouts import RolloutConfig
 
-    names = ("switch_radius", "waypoint_steps", "goal_radius", "max_steps", "lookahead")
-    given = {name: getattr(args, name) for name in names if getattr(args, name) is not None}
-    rollout = RolloutConfig(**given, alpha=alpha)
-    cfg = ClosedLoopConfig(
-        trackers=list(args.tracker), layers=tuple(x.strip() for x in args.layers.split(",") if x.strip()),
-        methods=tuple(x.strip() for x in args.closed_loop_methods.split(",") if x.strip()), rollout=rollout,
-        bootstrap=args.bootstrap, seed=args.seed, plot_queries=args.plot_queries)
+    options: ClosedLoopOptions = cfg.closed_loop
+    rollout = RolloutConfig(**options.rollout_values(), alpha=alpha)
+    closed = ClosedLoopConfig(
+        trackers=list(options.tracker), layers=tuple(options.layers), methods=tuple(options.methods),
+        rollout=rollout, bootstrap=cfg.bootstrap, seed=cfg.seed, plot_queries=cfg.plot_queries)
     try:
-        cfg.validate()
+        closed.validate()
     except ValueError as e:
         raise EvaluationError(f"closed loop: {e}") from None
-    return cfg
+    return closed
 
 
 # -- loading and checking --------------------------------------------------------------------------------
@@ -276,11 +229,11 @@ def load_method(path: str, dataset: Any, device: str) -> tuple[Any, dict[str, An
     return rep, info
 
 
-def load_methods(args: argparse.Namespace, dataset: Any, device: str
+def load_methods(cfg: EvaluateConfig, dataset: Any, device: str
                  ) -> tuple[dict[str, list[tuple[str, Any]]], list[tuple[str, Any]], dict[str, list[Any]]]:
     """(methods {name: [(path, representation)] per seed}, IvI references [(path, representation)], what
     was loaded {name: [info]}) of the command's checkpoint flags, each checked against the dataset."""
-    checkpoints = [(None, p) for p in args.checkpoint] + list(parse_named(args.checkpoints))
+    checkpoints = [(None, p) for p in cfg.checkpoint] + list(parse_named(cfg.checkpoints))
     methods: dict[str, list[tuple[str, Any]]] = {}
     loaded: dict[str, list[dict[str, Any]]] = {}
     for name, path in checkpoints:
@@ -289,7 +242,7 @@ def load_methods(args: argparse.Namespace, dataset: Any, device: str
         methods.setdefault(key, []).append((path, rep))
         loaded.setdefault(key, []).append(info)
     ivi = []
-    for path in args.ivi:
+    for path in cfg.ivi:
         rep, info = load_method(path, dataset, device)
         if rep.kind != "ivi":
             raise EvaluationError(f"--ivi {path} holds a {rep.kind!r} representation, not 'ivi'")
@@ -299,14 +252,14 @@ def load_methods(args: argparse.Namespace, dataset: Any, device: str
     return methods, ivi, loaded
 
 
-def environment_spec(args: argparse.Namespace, dataset: Any) -> Any:
+def environment_spec(cfg: EvaluateConfig, dataset: Any) -> Any:
     """The dataset's environment spec (meta.json ``env_spec``) when it is not a Point map, else None (the
     grid-map path: ``--map`` or the map the dataset records)."""
     from momo_rl.envs.base import spec_of_dataset
     from momo_rl.envs.maps import GridMap
 
     name = dataset.meta.get("env_spec")
-    if not isinstance(name, str) or args.map:
+    if not isinstance(name, str) or cfg.map:
         return None
     try:
         spec = spec_of_dataset(dataset.meta)
@@ -315,26 +268,12 @@ def environment_spec(args: argparse.Namespace, dataset: Any) -> Any:
     return None if isinstance(spec.world, GridMap) else spec
 
 
-def validate_args(args: argparse.Namespace) -> None:
+def check_config(cfg: EvaluateConfig) -> None:
     """Every check that needs no heavy import: run before torch and the data are loaded."""
-    if not (args.checkpoint or args.checkpoints or args.ivi):
-        raise EvaluationError(
-            "give at least one checkpoint: --checkpoint PATH, --checkpoints NAME=PATH or --ivi PATH"
-        )
-    if args.max_support is not None and args.max_support < 1:
-        raise EvaluationError(f"--max-support must be >= 1, got {args.max_support}")
-    for name in ("queries", "waypoints", "knn", "bootstrap"):
-        if getattr(args, name) < 1:
-            raise EvaluationError(f"--{name} must be >= 1, got {getattr(args, name)}")
-    if args.plot_queries < 0:
-        raise EvaluationError(f"--plot-queries must be >= 0, got {args.plot_queries}")
-    if args.map is not None and not Path(args.map).suffix and Path(args.map).is_dir():
-        raise EvaluationError(f"--map {args.map} is a directory; give a map name or a map YAML file")
-    parse_deltas(args.delta)
-    parse_named(args.checkpoints)
+    cfg.validate()
     # refused before any work: `.`, a file, an existing folder without --overwrite, and a folder that
     # holds anything evaluate did not write (its marker lists what it wrote)
-    check_overwrite(args.out, args.overwrite, PROGRAM, legacy=("metrics.json",))
+    check_overwrite(cfg.out, cfg.overwrite, PROGRAM, legacy=("metrics.json",))
 
 
 def _check_device(name: str) -> None:
@@ -348,35 +287,35 @@ def _check_device(name: str) -> None:
         raise EvaluationError(f"--device {name}: CUDA is not available on this machine")
 
 
-def run(args: argparse.Namespace) -> dict[str, Any]:
+def run(cfg: EvaluateConfig) -> dict[str, Any]:
     """The whole command; raises ``EvaluationError`` (or the loaders' errors) on bad input."""
     from momo_rl.data.dataset import DatasetError, load_dataset
     from momo_rl.evaluation.open_loop import OpenLoopSetup, evaluate_open_loop, table
     from momo_rl.evaluation.queries import sample_queries
 
-    validate_args(args)
-    _check_device(args.device)
-    deltas = parse_deltas(args.delta)
-    configure_torch(args.threads or 0, flush_denormal=True)  # subnormals take the CPU's slow path
-    device = args.device
+    check_config(cfg)
+    _check_device(cfg.device)
+    deltas = parse_deltas(cfg.delta)
+    configure_torch(cfg.threads or 0, flush_denormal=True)  # subnormals take the CPU's slow path
+    device = cfg.device
     try:
-        dataset = load_dataset(args.dataset, split="held", verify=not args.no_verify)
+        dataset = load_dataset(cfg.dataset, split="held", verify=cfg.verify)
     except (DatasetError, FileNotFoundError) as e:
-        raise EvaluationError(f"--dataset {args.dataset}: {e}") from None
-    spec = environment_spec(args, dataset)
+        raise EvaluationError(f"--dataset {cfg.dataset}: {e}") from None
+    spec = environment_spec(cfg, dataset)
     if spec is not None:  # not a Point map: planned and scored through the spec (momo_rl.evaluation.spec)
         from momo_rl.evaluation.spec import run_spec
 
-        return run_spec(args, dataset, spec, deltas)
-    grid_map = _grid_map(args, dataset)
-    methods, ivi, loaded = load_methods(args, dataset, device)
+        return run_spec(cfg, dataset, spec, deltas)
+    grid_map = _grid_map(cfg, dataset)
+    methods, ivi, loaded = load_methods(cfg, dataset, device)
     queries = sample_queries(
-        dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1, grid_map=grid_map, device=device
+        dataset, cfg.queries, seed=cfg.seed, min_length=cfg.waypoints + 1, grid_map=grid_map, device=device
     )
     setup = OpenLoopSetup(
-        dataset, grid_map, queries, deltas, n_waypoints=args.waypoints, knn=args.knn, n_boot=args.bootstrap,
-        seed=args.seed, max_support=args.max_support, device=device,
-        routes=_route_queries(args.routes or grid_map.name, grid_map, args.seed),
+        dataset, grid_map, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
+        seed=cfg.seed, max_support=cfg.max_support, device=device,
+        routes=_route_queries(cfg.routes or grid_map.name, grid_map, cfg.seed),
         alpha=float(dataset.meta.get("alpha", 0.9)),
     )
     report, results = evaluate_open_loop(methods, setup, ivi=ivi)
@@ -385,64 +324,64 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             report[name]["loaded"] = infos
 
     metrics: dict[str, Any] = {
-        "protocol": _protocol(args, dataset, grid_map, deltas, queries, setup, ivi),
+        "protocol": _protocol(cfg, dataset, grid_map, deltas, queries, setup, ivi),
         "methods": report,
         "table": table(report),
         "closed_loop": None,
     }
-    with atomic_directory(args.out, overwrite=args.overwrite, program=PROGRAM,
+    with atomic_directory(cfg.out, overwrite=cfg.overwrite, program=PROGRAM,
                           legacy=("metrics.json",)) as tmp:
-        write_outputs(tmp, metrics, results, queries, grid_map, deltas, args.plot_queries, setup.routes)
-        if args.closed_loop:
-            metrics["closed_loop"] = _run_closed_loop(args, setup, results, tmp)
+        write_outputs(tmp, metrics, results, queries, grid_map, deltas, cfg.plot_queries, setup.routes)
+        if cfg.closed_loop.enabled:
+            metrics["closed_loop"] = _run_closed_loop(cfg, setup, results, tmp)
             atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
     return metrics
 
 
-def _grid_map(args: argparse.Namespace, dataset: Any) -> Any:
+def _grid_map(cfg: EvaluateConfig, dataset: Any) -> Any:
     """The Point map: ``--map`` or the dataset's, which must agree when both are given."""
     from momo_rl.checkpoint import map_name as _normalise_map
     from momo_rl.envs.maps import load_map
 
-    map_name = args.map or dataset.meta.get("map")
+    map_name = cfg.map or dataset.meta.get("map")
     if not map_name:
-        raise EvaluationError(f"dataset {args.dataset} records no 'map' in meta.json; pass --map NAME")
+        raise EvaluationError(f"dataset {cfg.dataset} records no 'map' in meta.json; pass --map NAME")
     try:
         grid_map = load_map(map_name)
     except (FileNotFoundError, ValueError) as e:
         raise EvaluationError(f"map {map_name!r}: {e}") from None
     if (
-        args.map
+        cfg.map
         and dataset.meta.get("map")
-        and _normalise_map(args.map) != _normalise_map(dataset.meta["map"])
+        and _normalise_map(cfg.map) != _normalise_map(dataset.meta["map"])
     ):
-        raise EvaluationError(f"--map {args.map!r} is not the dataset's map {dataset.meta['map']!r}")
+        raise EvaluationError(f"--map {cfg.map!r} is not the dataset's map {dataset.meta['map']!r}")
     return grid_map
 
 
-def _protocol(args: argparse.Namespace, dataset: Any, grid_map: Any, deltas: list[float], queries: Any,
+def _protocol(cfg: EvaluateConfig, dataset: Any, grid_map: Any, deltas: list[float], queries: Any,
               setup: Any, ivi: list[Any]) -> dict[str, Any]:
     """metrics.json's ``protocol``: what was evaluated, how, and on which machine."""
     import torch
 
-    device = args.device
+    device = cfg.device
     return {
-        "dataset": str(args.dataset),
+        "dataset": str(cfg.dataset),
         "dataset_hash": {
             "held": dataset.content_hash,
             "train": dataset.meta.get("content_hash", {}).get("train"),
         },
         "map": grid_map.name,
         "deltas": deltas,
-        "delta_spec": args.delta,
-        "n_waypoints": args.waypoints,
-        "knn": args.knn,
+        "delta_spec": cfg.delta,
+        "n_waypoints": cfg.waypoints,
+        "knn": cfg.knn,
         "queries": len(queries),
-        "queries_requested": args.queries,
+        "queries_requested": cfg.queries,
         "query_candidates": queries.candidates,
         "query_trajectories": [int(i) for i in queries.trajectory],
         "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
-        "seed": args.seed,
+        "seed": cfg.seed,
         "plan_cost": "sum over the n decoded waypoints of the map's per-step cost δ(xy) (risk_cost)",
         "r_norm": f"Σ|second differences| / |ΔC| of the mean cost curve on {len(deltas)} Δ values",
         "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
@@ -458,24 +397,25 @@ def _protocol(args: argparse.Namespace, dataset: Any, grid_map: Any, deltas: lis
             "held_out_states": len(dataset),
             "held_out_trajectories": dataset.num_trajectories,
             "excluded": "every row of the query trajectories (queries never sit in the decoding support)",
-            "subset": f"seeded random subset (seed {args.seed})" if args.max_support else "all",
+            "subset": f"seeded random subset (seed {cfg.seed})" if cfg.max_support else "all",
         },
         "sse_reference": [p for p, _ in ivi] or None,
-        "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
+        "bootstrap": {"resamples": cfg.bootstrap, "over": "queries (per seed), seeds (summary)"},
         "machine": describe_machine(str(device)),
         "torch": torch.__version__,
         "device": str(device),
+        "config": to_dict(cfg),  # the resolved EvaluateConfig (flags, --config files and key=value)
     }
 
 
-def _run_closed_loop(args: argparse.Namespace, setup: Any, results: dict[str, list[Any]], out: Path
+def _run_closed_loop(cfg: EvaluateConfig, setup: Any, results: dict[str, list[Any]], out: Path
                      ) -> dict[str, Any]:
     from momo_rl.checkpoint import CheckpointError
     from momo_rl.evaluation.closed_loop import ClosedLoopInputs, evaluate
 
-    cfg = closed_loop_config(args, setup.alpha)
+    closed = closed_loop_config(cfg, setup.alpha)
     try:
-        return evaluate(ClosedLoopInputs(setup, results, out, args.device), cfg)
+        return evaluate(ClosedLoopInputs(setup, results, out, cfg.device), closed)
     except CheckpointError as e:
         raise EvaluationError(f"--tracker: {e}") from None
 
@@ -646,12 +586,12 @@ def _jsonable(obj: Any) -> Any:
 
 def main(argv: Sequence[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    args = build_parser().parse_args(argv)
     try:
-        validate_args(args)  # bad flags answered at once, before the heavy imports
-        with hold_lock(args.out):  # a second evaluate into the same --out is refused at once
-            metrics = run(args)
-    except (EvaluationError, ExistsError, LockError) as e:
+        cfg = parse_args(argv)  # bad flags and keys answered at once, before the heavy imports
+        check_config(cfg)
+        with hold_lock(cfg.out):  # a second evaluate into the same --out is refused at once
+            metrics = run(cfg)
+    except (ConfigError, ExistsError, LockError) as e:  # EvaluationError is a ConfigError
         print(f"evaluate: error: {e}", file=sys.stderr)
         return 2
     for name, row in metrics["table"].items():
@@ -659,7 +599,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"{name}: {shown}")
     if metrics.get("closed_loop"):
         print_closed_loop(metrics["closed_loop"])
-    print(f"wrote {Path(args.out) / 'metrics.json'}")
+    print(f"wrote {Path(cfg.out) / 'metrics.json'}")
     return 0
 
 

@@ -12,13 +12,14 @@ reference tracker (``momo_rl.evaluation.spec_rollouts``).
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from momo_rl.config import to_dict
+from momo_rl.evaluation.config import EvaluateConfig
 from momo_rl.io import atomic_directory, atomic_write_json
 
 SKIPPED = {
@@ -28,7 +29,7 @@ SKIPPED = {
 }
 
 
-def spec_setup(args: argparse.Namespace, dataset: Any, spec: Any, deltas: list[float]) -> Any:
+def spec_setup(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]) -> Any:
     """The open-loop setup of ``evaluate``'s flags on a dataset of ``spec``."""
     from momo_rl.evaluation.cli import EvaluationError
     from momo_rl.evaluation.open_loop import OpenLoopSetup
@@ -36,65 +37,65 @@ def spec_setup(args: argparse.Namespace, dataset: Any, spec: Any, deltas: list[f
     from momo_rl.evaluation.queries import sample_queries
 
     try:
-        queries = sample_queries(dataset, args.queries, seed=args.seed, min_length=args.waypoints + 1,
-                                 device=args.device)
+        queries = sample_queries(dataset, cfg.queries, seed=cfg.seed, min_length=cfg.waypoints + 1,
+                                 device=cfg.device)
     except ValueError as e:
-        raise EvaluationError(f"--dataset {args.dataset}: {e}") from None
+        raise EvaluationError(f"--dataset {cfg.dataset}: {e}") from None
     return OpenLoopSetup(
-        dataset, None, queries, deltas, n_waypoints=args.waypoints, knn=args.knn, n_boot=args.bootstrap,
-        seed=args.seed, max_support=args.max_support, device=args.device, routes=None,
+        dataset, None, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
+        seed=cfg.seed, max_support=cfg.max_support, device=cfg.device, routes=None,
         plan_index=spec.plan_index, alpha=float(dataset.meta.get("alpha", 0.9)),
         geometry=spec_geometry(spec), retrieval=False,
     )
 
 
-def run_spec(args: argparse.Namespace, dataset: Any, spec: Any, deltas: list[float]) -> dict[str, Any]:
+def run_spec(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]) -> dict[str, Any]:
     """``evaluate`` on ``dataset`` of environment ``spec``: metrics.json, plans.npz, plots (module doc)."""
     from momo_rl.evaluation.cli import PROGRAM, _jsonable, closed_loop_config, load_methods
     from momo_rl.evaluation.open_loop import evaluate_open_loop, table
 
-    if args.closed_loop and args.tracker:
+    if cfg.closed_loop.enabled and cfg.closed_loop.tracker:
         from momo_rl.evaluation.cli import EvaluationError
 
         raise EvaluationError(f"--tracker: the {spec.name} closed loop flies its reference tracker only")
-    methods, ivi, loaded = load_methods(args, dataset, args.device)
-    setup = spec_setup(args, dataset, spec, deltas)
+    methods, ivi, loaded = load_methods(cfg, dataset, cfg.device)
+    setup = spec_setup(cfg, dataset, spec, deltas)
     report, results = evaluate_open_loop(methods, setup, ivi=ivi)
     for name, infos in loaded.items():
         if name in report:
             report[name]["loaded"] = infos
-    metrics: dict[str, Any] = {"protocol": protocol(args, dataset, spec, setup, [p for p, _ in ivi]),
+    metrics: dict[str, Any] = {"protocol": protocol(cfg, dataset, spec, setup, [p for p, _ in ivi]),
                                "methods": report, "table": table(report), "closed_loop": None}
-    with atomic_directory(args.out, overwrite=args.overwrite, program=PROGRAM,
+    with atomic_directory(cfg.out, overwrite=cfg.overwrite, program=PROGRAM,
                           legacy=("metrics.json",)) as tmp:
         atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
         write_arrays(tmp / "plans.npz", results, setup, deltas)
-        plot_outputs(tmp, metrics, results, setup, spec, args.plot_queries)
-        if args.closed_loop:
+        plot_outputs(tmp, metrics, results, setup, spec, cfg.plot_queries)
+        if cfg.closed_loop.enabled:
             from momo_rl.evaluation.spec_rollouts import evaluate_spec_closed_loop
 
-            cfg = closed_loop_config(args, setup.alpha)
-            metrics["closed_loop"] = evaluate_spec_closed_loop(spec, setup, results, cfg)
+            closed = closed_loop_config(cfg, setup.alpha)
+            metrics["closed_loop"] = evaluate_spec_closed_loop(spec, setup, results, closed)
             atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
     return metrics
 
 
-def protocol(args: argparse.Namespace, dataset: Any, spec: Any, setup: Any, sse_reference: list[str]
+def protocol(cfg: EvaluateConfig, dataset: Any, spec: Any, setup: Any, sse_reference: list[str]
              ) -> dict[str, Any]:
     from momo_rl.runs import describe_machine
 
     q = setup.queries
     return {
-        "dataset": str(args.dataset),
+        "dataset": str(cfg.dataset),
         "dataset_hash": {"held": dataset.content_hash,
                          "train": dataset.meta.get("content_hash", {}).get("train")},
         "env_spec": spec.name, "map": dataset.meta.get("map"), "plan_index": list(spec.plan_index),
-        "deltas": list(setup.deltas), "delta_spec": args.delta, "n_waypoints": args.waypoints,
-        "knn": args.knn,
-        "queries": len(q), "queries_requested": args.queries, "query_candidates": q.candidates,
+        "deltas": list(setup.deltas), "delta_spec": cfg.delta, "n_waypoints": cfg.waypoints,
+        "knn": cfg.knn,
+        "queries": len(q), "queries_requested": cfg.queries, "query_candidates": q.candidates,
         "query_trajectories": [int(i) for i in q.trajectory],
         "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
-        "seed": args.seed,
+        "seed": cfg.seed,
         "plan_cost": f"sum over the n decoded waypoints of the spec's δ of their positions ({spec.name})",
         "sse": "IvI protocol: Σ over state dims of (waypoint k − τ[⌊k·len/(n+1)⌋])², mean over k",
         "path_risk": "polyline start → waypoints → goal resampled every ≤ 0.05 m, the spec's δ at each "
@@ -104,9 +105,10 @@ def protocol(args: argparse.Namespace, dataset: Any, spec: Any, setup: Any, sse_
                     "held_out_trajectories": dataset.num_trajectories,
                     "excluded": "every row of the query trajectories"},
         "sse_reference": sse_reference or None,
-        "bootstrap": {"resamples": args.bootstrap, "over": "queries (per seed), seeds (summary)"},
-        "machine": describe_machine(str(args.device)), "torch": torch.__version__,
-        "device": str(args.device),
+        "bootstrap": {"resamples": cfg.bootstrap, "over": "queries (per seed), seeds (summary)"},
+        "machine": describe_machine(str(cfg.device)), "torch": torch.__version__,
+        "device": str(cfg.device),
+        "config": to_dict(cfg),  # the resolved EvaluateConfig
     }
 
 
