@@ -3,6 +3,7 @@
     python -m momo_rl.demo                 # pretrained checkpoints when shipped, else trains small ones
     python -m momo_rl.demo --retrain       # everything from scratch (the small recipe: ≤ 15 min on 2 cores)
     python -m momo_rl.demo --overwrite     # replace an earlier runs/demo
+    python -m momo_rl.demo recipe=tiny out=/tmp/demo progress=false   # the same options as config keys
 
 Steps, each by the project's own entry point (the same code as the command lines):
 
@@ -42,7 +43,15 @@ from pathlib import Path
 from types import ModuleType
 from typing import Any
 
-from momo_rl.config import CONFIG_DIR, REPO_ROOT, git_commit, load_config
+from momo_rl.config import (
+    CONFIG_DIR,
+    REPO_ROOT,
+    ConfigError,
+    config_help,
+    git_commit,
+    load_config,
+    parse_flags,
+)
 from momo_rl.io import ExistsError, atomic_write_json
 from momo_rl.runs import load_script
 
@@ -97,6 +106,23 @@ RECIPES: dict[str, DemoRecipe] = {
         plot_queries=1,
     ),
 }
+
+
+@dataclass
+class DemoConfig:
+    """The demo's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    out: str = str(DEFAULT_OUT)  # --out: output folder
+    recipe: str = "small"  # --recipe: small (≤ 15 min on 2 cores) or tiny (seconds, for tests)
+    retrain: bool = False  # --retrain: train everything from scratch
+    overwrite: bool = False  # --overwrite: replace an earlier demo output folder
+    pretrained: str = str(PRETRAINED_DIR)  # --pretrained: folder of shipped checkpoints
+    threads: int | None = None  # --threads: torch CPU threads for the evaluation (None: torch's choice)
+    progress: bool = True  # progress bars (--no-progress: false)
+
+    def validate(self) -> None:
+        if self.recipe not in RECIPES:
+            raise ValueError(f"unknown recipe {self.recipe!r}: choose one of {sorted(RECIPES)}")
 
 
 class DemoError(RuntimeError):
@@ -388,22 +414,48 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
     return summary
 
 
-def main(argv: Sequence[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The demo's flags: a thin layer over :class:`DemoConfig` (only the flags given are set)."""
     p = argparse.ArgumentParser(prog="python -m momo_rl.demo", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--out", default=str(DEFAULT_OUT), help="output folder (default runs/demo)")
+                                epilog=config_help(DemoConfig) + "\n\nexplicit flags win over --config files "
+                                "and key=value", formatter_class=argparse.RawDescriptionHelpFormatter,
+                                argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of DemoConfig keys")
+    p.add_argument("--out", help="output folder (default runs/demo)")
     p.add_argument("--retrain", action="store_true", help="train everything from scratch (small recipe)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo output folder")
-    p.add_argument("--recipe", choices=sorted(RECIPES), default="small",
+    p.add_argument("--recipe", choices=sorted(RECIPES),
                    help="small (default, ≤ 15 min on 2 cores) or tiny (seconds, for tests)")
-    p.add_argument("--pretrained", default=str(PRETRAINED_DIR), help="folder of shipped checkpoints")
-    p.add_argument("--threads", type=int, default=None, help="torch CPU threads for the evaluation")
+    p.add_argument("--pretrained", help="folder of shipped checkpoints")
+    p.add_argument("--threads", type=int, help="torch CPU threads for the evaluation")
     p.add_argument("--no-progress", action="store_true", help="no progress bars")
-    args = p.parse_args(argv)
+    return p
+
+
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`DemoConfig` keys the given flags set."""
+    given = dict(vars(flags))
+    if given.pop("no_progress", False):
+        given["progress"] = False
+    return given
+
+
+def parse_args(argv: Sequence[str]) -> DemoConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`DemoConfig`."""
+    return parse_flags(DemoConfig, build_parser(), argv, flag_values)
+
+
+def run(cfg: DemoConfig) -> dict[str, Any]:
+    """:func:`run_demo` with the options of ``cfg``."""
+    return run_demo(cfg.out, cfg.recipe, retrain=cfg.retrain, overwrite=cfg.overwrite,
+                    pretrained=cfg.pretrained, progress=cfg.progress, threads=cfg.threads)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
     try:
-        run_demo(args.out, args.recipe, retrain=args.retrain, overwrite=args.overwrite,
-                 pretrained=args.pretrained, progress=not args.no_progress, threads=args.threads)
-    except (ExistsError, DemoError) as e:
+        run(parse_args(argv))
+    except (ConfigError, ExistsError, DemoError) as e:
         print(f"demo: error: {e}", file=sys.stderr)
         return 2
     return 0

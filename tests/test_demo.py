@@ -15,7 +15,9 @@ from momo_rl.data.synthetic import random_walk_transitions
 from momo_rl.demo import (
     MARKER,
     RECIPES,
+    DemoConfig,
     main,
+    parse_args,
     pretrained_representation,
     pretrained_tracker,
     run_demo,
@@ -137,3 +139,20 @@ def test_every_recipe_fits_the_committed_configs(name) -> None:
     tracker = load_config(TrackerConfig, [TRACKER_CONFIG], ["env.map=four_obstacles", *recipe.tracker])
     tracker.validate()
     assert recipe.queries >= 1
+
+
+def test_demo_flags_config_file_and_keys_make_one_config(tmp_path, capsys) -> None:
+    out = str(tmp_path / "demo")
+    by_flags = parse_args(["--recipe", "tiny", "--out", out, "--no-progress", "--threads", "1", "--retrain",
+                           "--overwrite", "--pretrained", "shipped"])
+    config = tmp_path / "demo.yaml"
+    config.write_text("recipe: tiny\nretrain: true\nprogress: false\npretrained: shipped\n")
+    by_keys = parse_args(["--config", str(config), f"out={out}", "threads=1", "overwrite=true"])
+    assert by_keys == by_flags == DemoConfig(out=out, recipe="tiny", retrain=True, overwrite=True,
+                                             pretrained="shipped", threads=1, progress=False)
+    assert parse_args(["--config", str(config), "--recipe", "small"]).recipe == "small"  # flags win
+    assert parse_args([]) == DemoConfig()  # the flags' defaults: runs/demo, small, shipped checkpoints
+    assert main(["recipe=huge"]) == 2 and "unknown recipe 'huge'" in capsys.readouterr().err
+    assert main(["retrian=true"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("demo: error:") and "'retrian'" in err and len(err.strip().splitlines()) == 1
