@@ -102,8 +102,13 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 CONFIG_USAGE = """\
-Every flag is also a config key (momo_rl/evaluation/config.py): evaluate --config FILE [--config FILE ...]
-[key=value ...] [flags]. Precedence: defaults < --config files (in order) < key=value < explicit flags."""
+Every flag is also a config key (momo_rl/evaluation/config.py): its name with _ (--max-support:
+max_support), except --no-verify (verify=false) and the closed-loop flags, which sit under closed_loop.
+(--closed-loop: closed_loop.enabled, --closed-loop-methods: closed_loop.methods, --max-steps:
+closed_loop.max_steps). Precedence: defaults < --config files (in order) < key=value < explicit flags; a
+flag replaces a list key (--checkpoint x over checkpoint: [a, b]). As with any nargs="+" flag, the words
+after --checkpoints NAME=PATH ... are more checkpoints until the next flag: give key=value before it."""
+
 
 def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
     g = parser.add_argument_group("closed loop (--closed-loop)")
