@@ -30,41 +30,10 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import torch
-from tqdm import tqdm
-
-from momo_rl import distributed
-from momo_rl.checkpoint import (
-    DATASET_ENV,
-    REPRESENTATION_KIND,
-    CheckpointError,
-    capture_rng_state,
-    check_compatible,
-    checkpoint_path,
-    dataset_env,
-    latest_checkpoint,
-    load_checkpoint,
-    prune_checkpoints,
-    restore_rng_state,
-    save_checkpoint,
-)
 from momo_rl.cli_errors import run_cli
 from momo_rl.config import REPO_ROOT, ConfigError, check_memory, parse_config, to_dict
-from momo_rl.data.dataset import OfflineDataset, load_dataset
-from momo_rl.data.sampler import PairSampler, VIPSampler
-from momo_rl.envs.base import spec_of_dataset
 from momo_rl.io import atomic_write_json, check_output_path, hold_lock, remove_temporaries
-from momo_rl.models import LossConfig, ModelConfig, Representation, make_representation, representation_class
-from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss
-from momo_rl.runs import (
-    MetricsLog,
-    configure_torch,
-    holds_run,
-    refuse_unless_overwrite,
-    seed_everything,
-    start_fresh,
-    start_wandb,
-)
+from momo_rl.models.config import LossConfig, ModelConfig
 
 
 @dataclass
@@ -119,6 +88,47 @@ class Config:
         if self.wandb_mode not in ("offline", "online"):
             raise ValueError(f"wandb_mode must be offline | online, got {self.wandb_mode!r}")
 
+
+# The command line is parsed and checked here, before the heavy imports below (torch, the data and model
+# modules: seconds), so a bad key or value is answered at once. Only the imports above may precede it.
+if __name__ == "__main__":
+    COMMAND_LINE: list[Config] = []
+    _code = run_cli(lambda argv: COMMAND_LINE.append(parse_config(Config, argv)))
+    if not COMMAND_LINE:
+        sys.exit(_code)
+
+import torch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from momo_rl import distributed  # noqa: E402
+from momo_rl.checkpoint import (  # noqa: E402
+    DATASET_ENV,
+    REPRESENTATION_KIND,
+    CheckpointError,
+    capture_rng_state,
+    check_compatible,
+    checkpoint_path,
+    dataset_env,
+    latest_checkpoint,
+    load_checkpoint,
+    prune_checkpoints,
+    restore_rng_state,
+    save_checkpoint,
+)
+from momo_rl.data.dataset import OfflineDataset, load_dataset  # noqa: E402
+from momo_rl.data.sampler import PairSampler, VIPSampler  # noqa: E402
+from momo_rl.envs.base import spec_of_dataset  # noqa: E402
+from momo_rl.models import Representation, make_representation, representation_class  # noqa: E402
+from momo_rl.models.losses import NormConstraint, contrastive_loss, vip_loss  # noqa: E402
+from momo_rl.runs import (  # noqa: E402
+    MetricsLog,
+    configure_torch,
+    holds_run,
+    refuse_unless_overwrite,
+    seed_everything,
+    start_fresh,
+    start_wandb,
+)
 
 # Keys a resumed run may change; anything else must match the checkpoint (model, loss, data, optimiser).
 RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "flush_denormal", "compile",
@@ -465,4 +475,4 @@ def main(cfg: Config, stop_after: int | None = None) -> Path:
     return training.train(stop_after)
 
 if __name__ == "__main__":
-    sys.exit(run_cli(lambda argv: main(parse_config(Config, argv))))
+    sys.exit(run_cli(lambda argv: main(COMMAND_LINE[0])))

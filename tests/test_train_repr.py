@@ -194,6 +194,20 @@ def test_command_line_entry_point(datasets, tmp_path):
     assert load_checkpoint(out).config["batch_size"] == 8  # the override beat the recipe's 128
 
 
+@pytest.mark.parametrize("override, named", [("querys=1", "'querys'"),
+                                             ("steps=-1", "steps must be positive")])
+def test_a_bad_command_line_is_answered_before_torch_is_imported(override, named):
+    """The script checks its config before its heavy imports: a process that refuses it never loads torch."""
+    code = ("import runpy, sys\n"
+            f"sys.argv = ['train_repr.py', {override!r}]\n"
+            "try:\n    runpy.run_path('train_repr.py', run_name='__main__')\n"
+            "except SystemExit as e:\n    code = e.code\n"
+            "assert code == 2 and 'torch' not in sys.modules, (code, 'torch' in sys.modules)\n")
+    done = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    assert named in done.stderr and done.stderr.startswith("error: ")
+
+
 @pytest.fixture(scope="module")
 def point_dataset(tmp_path_factory):
     out = tmp_path_factory.mktemp("point") / "four_obstacles_tiny"
