@@ -40,7 +40,7 @@ import numpy as np
 # torch, the checkpoint loader and the simulator are imported where they are used, so that a bad flag is
 # answered before seconds of imports
 from momo_rl.config import ConfigError, config_help, parse_flags, to_dict
-from momo_rl.evaluation.config import (  # noqa: F401  (EvaluationError, parse_deltas: this module's API)
+from momo_rl.evaluation.config import (
     ROLLOUT_FIELDS,
     ClosedLoopOptions,
     EvaluateConfig,
