@@ -64,7 +64,8 @@ def test_config_file_and_overrides_make_the_flags_config(tmp_path) -> None:
     assert to_dict(defaults) == to_dict(EvaluateConfig(checkpoint=["a"], dataset="d", out="o"))
     paper = ("0..1", 100, 12, 1000)
     assert (defaults.delta, defaults.queries, defaults.waypoints, defaults.bootstrap) == paper
-    assert defaults.closed_loop.layers == ["none", "grid_detour"] and defaults.closed_loop.enabled is False
+    assert defaults.closed_loop.layers == ["none", "grid_detour", "geometry_detour"]
+    assert defaults.closed_loop.enabled is False
 
 
 def test_precedence_defaults_files_overrides_flags(tmp_path) -> None:

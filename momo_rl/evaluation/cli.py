@@ -117,7 +117,9 @@ def _closed_loop_arguments(parser: argparse.ArgumentParser) -> None:
                         "The PD controller is always evaluated too, as 'pd'")
     g.add_argument("--layers", metavar="LIST",
                    help="execution layers between planner and tracker, each reported with its controls: "
-                        "none (as decoded), grid_detour (default: both)")
+                        "none (as decoded), grid_detour (Point maps: the occupancy grid), geometry_detour "
+                        "(an environment's own detour, e.g. the Drone's round the column); default: all, "
+                        "each environment running those its world supports")
     g.add_argument("--closed-loop-methods", metavar="LIST",
                    help="methods whose plans are executed (those present; default momo,ivi,retrieval)")
     numeric = (

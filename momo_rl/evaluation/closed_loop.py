@@ -266,7 +266,10 @@ def _protocol(cfg: ClosedLoopConfig, setup: Any, sources: dict[str, str], method
               ) -> dict[str, Any]:
     return {
         **dataclasses.asdict(cfg.rollout), "map": setup.grid_map.name, "queries": len(setup.queries),
-        "deltas": list(setup.deltas), "trackers": sources, "layers": list(cfg.layers), "methods": methods,
+        "deltas": list(setup.deltas), "trackers": sources,
+        "layers": [name for name in cfg.layers if name in GRID_LAYERS], "methods": methods,
+        "skipped": {name: "needs an environment detour (EnvSpec.detour); Point maps use grid_detour"
+                    for name in cfg.layers if name not in GRID_LAYERS},
         "plans": "the open-loop plans of each method's first checkpoint, as decoded or through a layer",
         "costs": "δ of the state reached at each step, up to arrival (or max_steps)",
         "controls": f"fixed plan: each query's Δ = {cfg.control_delta} plan through the same layer at every "

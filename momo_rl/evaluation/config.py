@@ -105,7 +105,9 @@ class ClosedLoopOptions:
 
     enabled: bool = False  # --closed-loop: also execute the plans in the simulator
     tracker: list[str] = field(default_factory=list)  # --tracker [NAME=]PATH, repeatable; pd always runs
-    layers: list[str] = field(default_factory=lambda: ["none", "grid_detour"])  # --layers
+    # --layers; each environment runs those its world supports (Point maps: none, grid_detour; a spec with a
+    # detour, e.g. the Drone: none, geometry_detour) and records why it skipped the others
+    layers: list[str] = field(default_factory=lambda: ["none", "grid_detour", "geometry_detour"])
     methods: list[str] = field(default_factory=lambda: ["momo", "ivi", "retrieval"])  # --closed-loop-methods
     switch_radius: float | None = None  # metres: next waypoint inside this distance
     waypoint_steps: int | None = None  # next waypoint after this many steps on one
