@@ -15,7 +15,8 @@ there is one, both execution layers (``none``: as decoded; ``grid_detour``) and 
                     "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}}
 
 (``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own),
-``<out>/behaviour.md`` and, per map, the figures under ``<out>/<map>/behaviour/``.
+``<out>/behaviour.md`` and, per map, the figures under ``<out>/<map>/behaviour/``. The rows and the
+markdown come from ``momo_rl.evaluation.behaviour`` (which the Drone's ``scripts/reproduce.py`` uses too).
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-import numpy as np
+from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("momo", "ivi_sa", "pca_sa", "vip_sa")
@@ -108,76 +109,6 @@ def run_map(map_name: str, args: argparse.Namespace) -> None:
     (args.runs / map_name / "behaviour_eval.json").write_text(json.dumps(stamp, indent=2))
 
 
-def _closed(closed: dict[str, Any] | None, method: str) -> dict[str, Any]:
-    keys = (
-        "spearman_delta_cvar",
-        "min_success",
-        "spearman_delta_steps",
-        "control_fixed_plan_rho",
-        "control_ivi_delta_c",
-    )
-    per = ((closed or {}).get("methods") or {}).get(method) or {}
-    out = {}
-    for tracker, per_layer in per.items():
-        out[tracker] = {}
-        for layer, row in per_layer.items():
-            out[tracker][layer] = {k: row.get(k) for k in keys}
-            if row.get("routes"):
-                out[tracker][layer]["executed_safe_route_frac"] = row["routes"]["safe_route_frac"]
-    return out
-
-
-def _collisions(m: dict[str, Any]) -> dict[str, Any]:
-    """Share of plan legs through an obstacle (mean over plans, seeds) and share of plans with such a leg.
-
-    Evaluations made before both were stored had only the second under "leg_collision_frac"; the first is
-    then the mean of the per-Δ leg shares they stored."""
-    summary = m["summary"]
-    if "plans_with_collision_frac" in summary:
-        return {
-            "leg_collision_frac": summary.get("leg_collision_frac"),
-            "plans_with_collision_frac": summary["plans_with_collision_frac"],
-        }
-    legs = [np.mean(list(s["path"]["leg_collision_by_delta"].values())) for s in m["seeds"]]
-    return {
-        "leg_collision_frac": float(np.mean(legs)),
-        "plans_with_collision_frac": summary.get("leg_collision_frac"),
-    }
-
-
-def method_entry(m: dict[str, Any], closed: dict[str, Any] | None, name: str) -> dict[str, Any]:
-    """One method's row of behaviour.json from its metrics.json entry."""
-    averaged = m["seed_averaged"]
-    routes = [s.get("routes") for s in m["seeds"]]
-    safe = routes[0]["safe_route_frac"] if routes[0] else None
-    return {
-        "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
-        "path_delta_c": averaged["path_cvar"]["delta_c"],
-        "path_r_norm": averaged["path_cvar"]["r_norm"],
-        "waypoint_rho": averaged["waypoint_cost"]["spearman_rho"],
-        "waypoint_delta_c": averaged["waypoint_cost"]["delta_c"],
-        "sse_ratio": m["summary"].get("sse_ratio"),
-        **_collisions(m),
-        "route_change_frac": m["summary"].get("route_change_frac"),
-        "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
-        "safe_route_frac_by_delta": safe,
-        "seeds": [
-            {
-                "checkpoint": s.get("checkpoint"),
-                "path_cvar_rho": s.get("path_cvar_rho"),
-                "path_delta_c": s.get("path_delta_c"),
-                "waypoint_rho": s.get("spearman_rho"),
-                "route_change_frac": s.get("route_change_frac"),
-                "safe_route_frac": None
-                if not s.get("routes")
-                else {k: v for k, v in s["routes"]["safe_route_frac"].items() if k in ("0", "1")},
-            }
-            for s in m["seeds"]
-        ],
-        "closed_loop": _closed(closed, name),
-    }
-
-
 def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
     table: dict[str, Any] = {}
     provenance: dict[str, Any] = {}
@@ -187,7 +118,7 @@ def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
             continue
         metrics = json.loads(metrics_path.read_text())
         closed = metrics.get("closed_loop")
-        table[map_name] = {name: method_entry(m, closed, name) for name, m in metrics["methods"].items()}
+        table[map_name] = behaviour_from_metrics(metrics, str(metrics_path))
         stamp = args.runs / map_name / "behaviour_eval.json"
         provenance[map_name] = {
             "run": json.loads(stamp.read_text()) if stamp.exists() else None,
@@ -214,41 +145,6 @@ def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
                 shutil.copy2(src, figures / name)
         shutil.copy2(metrics_path, figures / "metrics.json")
     return {"table": table, "provenance": provenance}
-
-
-def markdown(table: dict[str, Any]) -> str:
-    def f(v: Any) -> str:
-        return "—" if v is None else f"{v:.2f}"
-
-    lines = [
-        "| map | method | path-CVaR ρ | path ΔC | waypoint ρ | legs through obstacles | route change | "
-        "safe route Δ=0 / Δ=1 | seeds |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
-    ]
-    for map_name, methods in table.items():
-        for name, e in methods.items():
-            safe = e["safe_route_frac"] or {}
-            lines.append(
-                f"| {map_name} | {name} | {f(e['path_cvar_rho'])} | {f(e['path_delta_c'])} | "
-                f"{f(e['waypoint_rho'])} | {f(e['leg_collision_frac'])} | {f(e['route_change_frac'])} | "
-                f"{f(safe.get('0'))} / {f(safe.get('1'))} | {len(e['seeds'])} |"
-            )
-    lines += [
-        "",
-        "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
-        "fixed-plan ρ | IvI ΔC |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|",
-    ]
-    for map_name, methods in table.items():
-        for name, e in methods.items():
-            for tracker, per_layer in (e.get("closed_loop") or {}).items():
-                for layer, r in per_layer.items():
-                    lines.append(
-                        f"| {map_name} | {name} | {tracker} | {layer} | {f(r['spearman_delta_cvar'])} | "
-                        f"{f(r['min_success'])} | {f(r['spearman_delta_steps'])} | "
-                        f"{f(r['control_fixed_plan_rho'])} | {f(r['control_ivi_delta_c'])} |"
-                    )
-    return "\n".join(lines) + "\n"
 
 
 def write_paper_table(maps: Sequence[str], args: argparse.Namespace) -> None:
@@ -289,7 +185,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     (args.out / "behaviour_provenance.json").write_text(
         json.dumps({"command": command, "by_map": report["provenance"]}, indent=1)
     )
-    (args.out / "behaviour.md").write_text(markdown(report["table"]))
+    (args.out / "behaviour.md").write_text(behaviour_markdown(report["table"]))
     print((args.out / "behaviour.md").read_text())
     return 0
 

@@ -24,6 +24,7 @@ ENV_TITLES = {
     "four_obstacles": "Point Four Obstacles",
     "contour": "Point Contour",
     "apartment": "Point Apartment (paper: Point Habitat)",
+    "drone": "Drone",
 }
 
 # Paper, Table "risk_profile_metrics". The paper's "Point Habitat" is our apartment map. It
@@ -48,6 +49,16 @@ PAPER_POINT: dict[str, dict[str, dict[str, float]]] = {
         "vip_sa": {"delta_c": -3.00, "spearman_rho": -0.98, "r_norm": 0.88},
     },
 }
+# Same table, the Drone row (MoMo on the 6-D position + velocity subset of its 18-D state).
+PAPER_DRONE: dict[str, dict[str, dict[str, float]]] = {
+    "drone": {
+        "momo": {"delta_c": 3.42, "spearman_rho": 0.87, "r_norm": 3.08},
+        "ivi_sa": {"delta_c": 7.21, "spearman_rho": 0.60, "r_norm": 5.72},
+        "pca_sa": {"delta_c": 0.03, "spearman_rho": 0.28, "r_norm": 15.04},
+        "vip_sa": {"delta_c": 3.07, "spearman_rho": 0.80, "r_norm": 1.27},
+    },
+}
+PAPER: dict[str, dict[str, dict[str, float]]] = {**PAPER_POINT, **PAPER_DRONE}
 
 
 class ReportError(ValueError):
@@ -104,7 +115,7 @@ def _ordered(names: Sequence[str]) -> list[str]:
 
 def markdown_report(
     summary: Mapping[str, Mapping[str, Mapping[str, Any]]],
-    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER_POINT,
+    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER,
     provenance: Mapping[str, Any] | None = None,
     title: str = "Point reproduction: open-loop planning metrics",
 ) -> str:
@@ -169,8 +180,9 @@ def write_report(
     out_dir: str | Path,
     summary: Mapping[str, Mapping[str, Mapping[str, Any]]],
     provenance: Mapping[str, Any],
-    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER_POINT,
+    paper: Mapping[str, Mapping[str, Mapping[str, float]]] = PAPER,
     merge: bool = True,
+    title: str = "Point reproduction: open-loop planning metrics",
 ) -> dict[str, Path]:
     """Write ``summary.json`` ({env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}),
     ``provenance.json`` and ``summary.md`` under ``out_dir`` (each atomically).
@@ -199,7 +211,7 @@ def write_report(
         "summary": atomic_write_json(out_dir / "summary.json", clean),
         "provenance": atomic_write_json(out_dir / "provenance.json", dict(provenance)),
     }
-    text = markdown_report(clean, paper, provenance)
+    text = markdown_report(clean, paper, provenance, title=title)
     paths["markdown"] = atomic_write_bytes(out_dir / "summary.md", text.encode())
     return paths
 

@@ -1,0 +1,170 @@
+"""The behaviour table: path risk, route choice and the closed loop with its controls, per env and method.
+
+:func:`behaviour_from_metrics` reads one ``evaluate`` metrics.json (one env, several methods) into::
+
+    {method: {"path_cvar_rho", "path_delta_c", "path_r_norm", "waypoint_rho", "waypoint_delta_c",
+              "sse_ratio", "leg_collision_frac", "plans_with_collision_frac", "route_change_frac",
+              "safe_route_frac": {"0": .., "1": ..}, "safe_route_frac_by_delta", "seeds": [..],
+              "closed_loop": {tracker: {layer: {"spearman_delta_cvar", "min_success",
+              "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}
+
+(``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own;
+the route fields are null where the env has no route families, e.g. the Drone).
+:func:`behaviour_markdown` renders ``{env: that}``; :func:`write_env_report` writes one env's
+``summary.json`` / ``summary.md`` / ``provenance.json`` (the paper's table, :mod:`~momo_rl.evaluation.report`)
+and ``behaviour.json`` / ``behaviour.md`` from one metrics.json.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from momo_rl.io import atomic_write_bytes, atomic_write_json
+
+CLOSED_LOOP_KEYS = (
+    "spearman_delta_cvar",
+    "min_success",
+    "spearman_delta_steps",
+    "control_fixed_plan_rho",
+    "control_ivi_delta_c",
+)
+
+
+def closed_loop_entry(closed: Mapping[str, Any] | None, method: str) -> dict[str, Any]:
+    """``{tracker: {layer: {CLOSED_LOOP_KEYS...}}}`` of ``method`` from a metrics.json's ``closed_loop``."""
+    per = ((closed or {}).get("methods") or {}).get(method) or {}
+    out: dict[str, Any] = {}
+    for tracker, per_layer in per.items():
+        out[tracker] = {}
+        for layer, row in per_layer.items():
+            out[tracker][layer] = {k: row.get(k) for k in CLOSED_LOOP_KEYS}
+            if row.get("routes"):
+                out[tracker][layer]["executed_safe_route_frac"] = row["routes"]["safe_route_frac"]
+    return out
+
+
+def collision_fractions(m: Mapping[str, Any]) -> dict[str, Any]:
+    """Share of plan legs through an obstacle (mean over plans, seeds) and share of plans with such a leg.
+
+    Evaluations made before both were stored had only the second under "leg_collision_frac"; the first is
+    then the mean of the per-Δ leg shares they stored."""
+    summary = m["summary"]
+    if "plans_with_collision_frac" in summary:
+        return {
+            "leg_collision_frac": summary.get("leg_collision_frac"),
+            "plans_with_collision_frac": summary["plans_with_collision_frac"],
+        }
+    legs = [np.mean(list(s["path"]["leg_collision_by_delta"].values())) for s in m["seeds"]]
+    return {
+        "leg_collision_frac": float(np.mean(legs)),
+        "plans_with_collision_frac": summary.get("leg_collision_frac"),
+    }
+
+
+def _seed_entry(s: Mapping[str, Any]) -> dict[str, Any]:
+    return {
+        "checkpoint": s.get("checkpoint"),
+        "path_cvar_rho": s.get("path_cvar_rho"),
+        "path_delta_c": s.get("path_delta_c"),
+        "waypoint_rho": s.get("spearman_rho"),
+        "route_change_frac": s.get("route_change_frac"),
+        "safe_route_frac": None
+        if not s.get("routes")
+        else {k: v for k, v in s["routes"]["safe_route_frac"].items() if k in ("0", "1")},
+    }
+
+
+def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
+    """One method's row of behaviour.json from its metrics.json entry (``closed``: the file's closed loop)."""
+    averaged = m["seed_averaged"]
+    routes = [s.get("routes") for s in m["seeds"]]
+    safe = routes[0]["safe_route_frac"] if routes[0] else None
+    return {
+        "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
+        "path_delta_c": averaged["path_cvar"]["delta_c"],
+        "path_r_norm": averaged["path_cvar"]["r_norm"],
+        "waypoint_rho": averaged["waypoint_cost"]["spearman_rho"],
+        "waypoint_delta_c": averaged["waypoint_cost"]["delta_c"],
+        "sse_ratio": m["summary"].get("sse_ratio"),
+        **collision_fractions(m),
+        "route_change_frac": m["summary"].get("route_change_frac"),
+        "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
+        "safe_route_frac_by_delta": safe,
+        "seeds": [_seed_entry(s) for s in m["seeds"]],
+        "closed_loop": closed_loop_entry(closed, name),
+    }
+
+
+def behaviour_from_metrics(metrics: Mapping[str, Any], source: str = "metrics.json") -> dict[str, Any]:
+    """``{method: row}`` (see the module docstring) of every method of one evaluate metrics.json."""
+    methods = metrics.get("methods") if isinstance(metrics, Mapping) else None
+    if not isinstance(methods, Mapping) or not methods:
+        raise ValueError(f"{source}: no 'methods' section (is it evaluate's metrics.json?)")
+    closed = metrics.get("closed_loop")
+    try:
+        return {name: method_entry(m, closed, name) for name, m in methods.items()}
+    except (KeyError, TypeError, IndexError) as e:
+        raise ValueError(f"{source}: a method entry lacks {e} (is it evaluate's metrics.json?)") from None
+
+
+def _f(v: Any) -> str:
+    return "—" if v is None else f"{v:.2f}"
+
+
+def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
+    """Two markdown tables of ``{env: {method: row}}``: open loop (path risk, routes), closed loop."""
+    lines = [
+        "| map | method | path-CVaR ρ | path ΔC | waypoint ρ | legs through obstacles | route change | "
+        "safe route Δ=0 / Δ=1 | seeds |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for map_name, methods in table.items():
+        for name, e in methods.items():
+            safe = e["safe_route_frac"] or {}
+            lines.append(
+                f"| {map_name} | {name} | {_f(e['path_cvar_rho'])} | {_f(e['path_delta_c'])} | "
+                f"{_f(e['waypoint_rho'])} | {_f(e['leg_collision_frac'])} | {_f(e['route_change_frac'])} | "
+                f"{_f(safe.get('0'))} / {_f(safe.get('1'))} | {len(e['seeds'])} |"
+            )
+    lines += [
+        "",
+        "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
+        "fixed-plan ρ | IvI ΔC |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for map_name, methods in table.items():
+        for name, e in methods.items():
+            for tracker, per_layer in (e.get("closed_loop") or {}).items():
+                for layer, r in per_layer.items():
+                    lines.append(
+                        f"| {map_name} | {name} | {tracker} | {layer} | {_f(r['spearman_delta_cvar'])} | "
+                        f"{_f(r['min_success'])} | {_f(r['spearman_delta_steps'])} | "
+                        f"{_f(r['control_fixed_plan_rho'])} | {_f(r['control_ivi_delta_c'])} |"
+                    )
+    return "\n".join(lines) + "\n"
+
+
+def write_env_report(out_dir: str | Path, env: str, metrics_path: str | Path, provenance: Mapping[str, Any],
+                     title: str | None = None) -> dict[str, Path]:
+    """One env's reports from one evaluate metrics.json, under ``out_dir``: ``summary.json`` (exactly
+    ``{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}``), ``summary.md`` (beside the paper's
+    values), ``provenance.json``, ``behaviour.json`` (``{env: {method: row}}``) and ``behaviour.md``."""
+    from momo_rl.evaluation.report import ENV_TITLES, summary_from_metrics, write_report
+
+    out_dir, metrics_path = Path(out_dir), Path(metrics_path)
+    if not metrics_path.is_file():
+        raise FileNotFoundError(f"metrics file not found: {metrics_path}")
+    metrics = json.loads(metrics_path.read_text())
+    table = {env: behaviour_from_metrics(metrics, str(metrics_path))}
+    summary = {env: summary_from_metrics(metrics, str(metrics_path))}
+    heading = title or f"{ENV_TITLES.get(env, env)} reproduction: open-loop planning metrics"
+    paths = write_report(out_dir, summary, provenance, merge=False, title=heading)
+    paths["behaviour"] = atomic_write_json(out_dir / "behaviour.json", table)
+    paths["behaviour_markdown"] = atomic_write_bytes(out_dir / "behaviour.md",
+                                                     behaviour_markdown(table).encode())
+    return paths
