@@ -1,5 +1,5 @@
 """PNG figures of the evaluation: plans on the map, cost and path risk vs Δ, waypoint error relative to IvI,
-routes by Δ, executed rollouts and realised CVaR vs Δ."""
+routes by Δ, executed rollouts and realised CVaR vs Δ; plans and flights in 3-D (``plot_plans_3d``)."""
 
 from __future__ import annotations
 
@@ -320,3 +320,108 @@ def save_figure(fig: Any, path: str | Path) -> Path:
     fig.savefig(path, dpi=130, bbox_inches="tight")
     plt.close(fig)
     return path
+
+
+def _draw_column_3d(ax: Any, radius: float, height: float) -> None:
+    """A vertical cylinder of ``radius`` on the origin from the floor to ``height`` (the Drone's column)."""
+    phi, z = np.meshgrid(np.linspace(0.0, 2 * np.pi, 48), np.array([0.0, height]))
+    ax.plot_surface(radius * np.cos(phi), radius * np.sin(phi), z, color="0.45", alpha=0.35, linewidth=0,
+                    shade=True, zorder=1)
+    ring = np.linspace(0.0, 2 * np.pi, 96)
+    for h in (0.0, height):
+        ax.plot(radius * np.cos(ring), radius * np.sin(ring), np.full_like(ring, h), color="0.3", lw=0.8)
+
+
+def _equal_box_3d(ax: Any, points: np.ndarray, column: tuple[float, float] | None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Limits (lo, hi) round ``points`` [N, 3] (and the column) with one scale on all three axes."""
+    lo, hi = points.min(0), points.max(0)
+    if column is not None:
+        lo = np.minimum(lo, [-column[0], -column[0], 0.0])
+        hi = np.maximum(hi, [column[0], column[0], 0.0])
+    lo, hi = lo - 0.15, hi + 0.15
+    lo[2] = max(lo[2], 0.0) if column is not None else lo[2]
+    for set_lim, a, b in zip((ax.set_xlim, ax.set_ylim, ax.set_zlim), lo, hi):
+        set_lim(a, b)
+    ax.set_box_aspect(tuple(hi - lo))
+    return lo, hi
+
+
+def plot_plans_3d(
+    path: str | Path,
+    starts: np.ndarray,
+    goals: np.ndarray,
+    plans: Sequence[Sequence[np.ndarray]],
+    deltas: Sequence[float],
+    column: tuple[float, float] | None = None,
+    flown: Sequence[Sequence[np.ndarray]] | None = None,
+    title: str = "",
+    query_labels: Sequence[str] | None = None,
+) -> Path:
+    """Plans in 3-D, one panel per query: start → waypoints → goal, one line per Δ coloured by Δ.
+
+    starts, goals: [Q, 3]; ``plans[q][k]``: [n, 3] waypoints of query q at ``deltas[k]`` (n may differ,
+    e.g. after an execution layer); ``column``: (radius, height) of a cylinder on the origin; ``flown``:
+    ``flown[q][k]`` [T, 3] executed positions, drawn solid, the plans then thin and dashed.
+    """
+    starts, goals = np.asarray(starts, dtype=np.float64), np.asarray(goals, dtype=np.float64)
+    q, norm = len(starts), Normalize(0.0, 1.0)
+    cols = min(q, 2)
+    rows = int(np.ceil(q / cols))
+    fig = plt.figure(figsize=(5.6 * cols + 1.0, 4.8 * rows))
+    axes = []
+    for i in range(q):
+        ax = fig.add_subplot(rows, cols, i + 1, projection="3d")
+        axes.append(ax)
+        drawn, shadows = [starts[i, None], goals[i, None]], []
+        for k, delta in enumerate(deltas):
+            color = DELTA_CMAP(norm(delta))
+            line = np.concatenate([starts[i, None], np.asarray(plans[i][k])[:, :3], goals[i, None]])
+            dashed = flown is not None
+            ax.plot(*line.T, "--" if dashed else "-", color=color, lw=1.0 if dashed else 2.0, alpha=0.9)
+            ax.plot(*line[1:-1].T, "o", color=color, ms=2.0 if dashed else 3.0, alpha=0.9)
+            drawn.append(line)
+            if flown is not None:
+                path_k = np.asarray(flown[i][k])[:, :3]
+                ax.plot(*path_k.T, "-", color=color, lw=2.0)
+                drawn.append(path_k)
+            shadows.append((drawn[-1], color))
+        ax.scatter(*starts[i], color=START_COLOR, s=60, edgecolors="black", depthshade=False, zorder=5)
+        ax.scatter(*goals[i], color=GOAL_COLOR, s=140, marker="*", edgecolors="black", depthshade=False,
+                   zorder=5)
+        lo, hi = _equal_box_3d(ax, np.concatenate(drawn), column)
+        # Each line's shadow on the floor: where a path passes the column is hard to see in 3-D alone.
+        for line, color in shadows:
+            ax.plot(line[:, 0], line[:, 1], np.full(len(line), lo[2]), "-", color=color, lw=0.8, alpha=0.35)
+        if column is not None:
+            _draw_column_3d(ax, column[0], min(column[1], hi[2]))
+        _style_3d(ax, f"query {i}" if query_labels is None else query_labels[i])
+    sm = plt.cm.ScalarMappable(norm=norm, cmap=DELTA_CMAP)
+    cbar = fig.colorbar(sm, ax=axes, shrink=0.6, pad=0.1)
+    cbar.set_label("preference Δ (0 risk-averse → 1 risk-tolerant)")
+    fig.legend(handles=_legend_3d(flown is not None, column is not None), loc="lower center", ncol=5,
+               fontsize=9, frameon=False, bbox_to_anchor=(0.45, 0.04))
+    fig.suptitle(title, fontsize=11)
+    return save_figure(fig, path)
+
+
+def _style_3d(ax: Any, title: str) -> None:
+    ax.view_init(elev=32, azim=-60)
+    for set_label, axis in ((ax.set_xlabel, "x"), (ax.set_ylabel, "y"), (ax.set_zlabel, "z")):
+        set_label(f"{axis} (m)", fontsize=8)
+    ax.tick_params(labelsize=7)
+    ax.set_title(title, fontsize=9)
+
+
+def _legend_3d(flown: bool, column: bool) -> list[Any]:
+    handles = [
+        plt.Line2D([], [], marker="o", color=START_COLOR, mec="black", ms=8, ls="none", label="start"),
+        plt.Line2D([], [], marker="*", color=GOAL_COLOR, mec="black", ms=13, ls="none", label="goal"),
+        plt.Line2D([], [], marker="o", color="grey", ms=3, ls="--" if flown else "-",
+                   label="planned waypoints" if flown else "decoded plan"),
+    ]
+    if flown:
+        handles.append(plt.Line2D([], [], color="grey", lw=2.0, label="flown"))
+    if column:
+        handles.append(plt.Rectangle((0, 0), 1, 1, color="0.6", label="column"))
+    return handles
