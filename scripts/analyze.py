@@ -13,6 +13,8 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import torch
@@ -21,52 +23,93 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.analysis import AnalysisProtocol, analyze, plot_analysis  # noqa: E402
 from momo_rl.checkpoint import CheckpointError, load_representation  # noqa: E402
-from momo_rl.config import git_commit  # noqa: E402
+from momo_rl.config import ConfigError, config_help, git_commit, parse_flags  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
 from momo_rl.evaluation.cli import parse_deltas  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
+SPLITS = ("held", "train")
 
-def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--checkpoint", required=True, help="representation checkpoint (file or run directory)")
-    p.add_argument("--dataset", required=True, help="dataset directory (its held-out split is analysed)")
-    p.add_argument("--out", required=True, help="output directory for analysis.json and analysis.png")
-    p.add_argument("--split", default="held", choices=("held", "train"))
-    p.add_argument("--delta", default="0..1", metavar="SPEC", help="0,0.5,1 | 0..1 | 0..1:21 (default 0..1)")
-    p.add_argument("--states", type=int, default=2000, help="size of the seeded state subset")
-    p.add_argument("--k", type=int, default=10, help="neighbours per state for the kNN overlap")
-    p.add_argument("--pairs", type=int, default=200_000, help="state pairs for the distance Spearman ρ")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=1)
+
+@dataclass
+class AnalyzeConfig:
+    """The script's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    checkpoint: str = ""  # required: representation checkpoint (file or run directory)
+    dataset: str = ""  # required: dataset directory (its held-out split is analysed)
+    out: str = ""  # required: output directory for analysis.json and analysis.png
+    split: str = "held"  # held | train
+    delta: str = "0..1"  # 0,0.5,1 | 0..1 | 0..1:21
+    states: int = 2000  # size of the seeded state subset
+    k: int = 10  # neighbours per state for the kNN overlap
+    pairs: int = 200_000  # state pairs for the distance Spearman rho
+    seed: int = 0
+    threads: int = 1
+    overwrite: bool = False
+
+    def validate(self) -> None:
+        missing = [f"--{name}" for name in ("checkpoint", "dataset", "out") if not getattr(self, name)]
+        if missing:
+            raise ValueError(f"the following arguments are required: {', '.join(missing)}")
+        if self.split not in SPLITS:
+            raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`AnalyzeConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(AnalyzeConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of AnalyzeConfig keys")
+    p.add_argument("--checkpoint", help="required: representation checkpoint (file or run directory)")
+    p.add_argument("--dataset", help="required: dataset directory (its held-out split is analysed)")
+    p.add_argument("--out", help="required: output directory for analysis.json and analysis.png")
+    p.add_argument("--split", choices=SPLITS, help="default held")
+    p.add_argument("--delta", metavar="SPEC", help="0,0.5,1 | 0..1 | 0..1:21 (default 0..1)")
+    p.add_argument("--states", type=int, help="size of the seeded state subset (default 2000)")
+    p.add_argument("--k", type=int, help="neighbours per state for the kNN overlap (default 10)")
+    p.add_argument("--pairs", type=int, help="state pairs for the distance Spearman ρ (default 200000)")
+    p.add_argument("--seed", type=int, help="default 0")
+    p.add_argument("--threads", type=int, help="default 1")
     p.add_argument("--overwrite", action="store_true")
-    return p.parse_args(argv)
+    return p
+
+
+def parse_args(argv: Sequence[str] | None) -> AnalyzeConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`AnalyzeConfig`; an
+    unknown key or a bad value is a ``ConfigError``."""
+    flags = list(sys.argv[1:] if argv is None else argv)
+    return parse_flags(AnalyzeConfig, build_parser(), flags, lambda given: dict(vars(given)))
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    torch.set_num_threads(args.threads)
-    out = Path(args.out)
-    if (out / "analysis.json").exists() and not args.overwrite:
+    try:
+        cfg = parse_args(argv)
+    except ConfigError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
+    torch.set_num_threads(cfg.threads)
+    out = Path(cfg.out)
+    if (out / "analysis.json").exists() and not cfg.overwrite:
         print(f"error: {out / 'analysis.json'} exists (pass --overwrite to replace it)", file=sys.stderr)
         return 2
     try:
-        protocol = AnalysisProtocol(n_states=args.states, k=args.k, n_pairs=args.pairs, seed=args.seed,
-                                    deltas=tuple(parse_deltas(args.delta)))
-        data = load_dataset(args.dataset, split=args.split)
-        representation = load_representation(args.checkpoint, dataset=data)
+        protocol = AnalysisProtocol(n_states=cfg.states, k=cfg.k, n_pairs=cfg.pairs, seed=cfg.seed,
+                                    deltas=tuple(parse_deltas(cfg.delta)))
+        data = load_dataset(cfg.dataset, split=cfg.split)
+        representation = load_representation(cfg.checkpoint, dataset=data)
         start = time.perf_counter()
         result = analyze(representation, data.td["observation"].float(), protocol)
     except (ValueError, OSError, CheckpointError) as e:  # bad arguments, data or checkpoint: one line
         print(f"error: {e}", file=sys.stderr)
         return 2
-    result.protocol.update(checkpoint=args.checkpoint, dataset=args.dataset, split=args.split,
+    result.protocol.update(checkpoint=cfg.checkpoint, dataset=cfg.dataset, split=cfg.split,
                            split_content_hash=data.content_hash, git_commit=git_commit(),
                            seconds=round(time.perf_counter() - start, 2))
     flags = argv if argv is not None else sys.argv[1:]
     command = " ".join(["python scripts/analyze.py", *flags])
     atomic_write_json(out / "analysis.json", result.to_json(command))
-    plot_analysis(result, out / "analysis.png", title=f"{representation.kind}: {args.checkpoint}")
+    plot_analysis(result, out / "analysis.png", title=f"{representation.kind}: {cfg.checkpoint}")
     far = len(result.deltas) - 1
     print(f"{representation.kind}: kNN overlap Δ0↔Δ{result.deltas[far]:g} {result.knn_overlap[0, far]:.3f}, "
           f"Spearman {result.distance_spearman[0, far]:.3f}, Procrustes {result.procrustes[0, far]:.3f}")
