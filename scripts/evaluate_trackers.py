@@ -14,14 +14,17 @@ from __future__ import annotations
 
 import argparse
 import sys
+from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.checkpoint import load_checkpoint  # noqa: E402
-from momo_rl.config import from_dict, git_commit  # noqa: E402
+from momo_rl.config import ConfigError, config_help, from_dict, git_commit, parse_flags  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 from policies.goal_env import evaluate_goal_reaching  # noqa: E402
 from policies.sac import TrackerConfig, load_tracker  # noqa: E402
@@ -36,34 +39,73 @@ def evaluate_map(checkpoint: Path, map_name: str, episodes: int, seed: int) -> d
     return {k: int(v) if k.startswith("goals_") else round(v, 4) for k, v in result.items()}
 
 
+@dataclass
+class TrackersConfig:
+    """The script's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    maps: list[str] = field(default_factory=lambda: list(MAPS))  # --maps a,b,c
+    checkpoints: str = str(REPO_ROOT / "checkpoints" / "point")  # <checkpoints>/<map>/tracker.pt
+    episodes: int = 2048
+    seed: int = 7
+    threads: int = 2
+    out: str = str(REPO_ROOT / "results" / "point" / "tracker_by_moves.json")
+
+    def validate(self) -> None:
+        if self.episodes < 1:
+            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`TrackersConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(TrackersConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of TrackersConfig keys")
+    p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
+    p.add_argument("--checkpoints", help="folder of <map>/tracker.pt (default checkpoints/point)")
+    p.add_argument("--episodes", type=int, help="random goals per map (default 2048)")
+    p.add_argument("--seed", type=int, help="default 7")
+    p.add_argument("--threads", type=int, help="default 2")
+    p.add_argument("--out", help="default results/point/tracker_by_moves.json")
+    return p
+
+
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`TrackersConfig` keys the given flags set."""
+    given = dict(vars(flags))
+    if "maps" in given:
+        given["maps"] = given["maps"].split(",")
+    return given
+
+
+def parse_args(argv: Sequence[str] | None = None) -> TrackersConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`TrackersConfig`."""
+    try:
+        return parse_flags(TrackersConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
+                           flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"evaluate_trackers: error: {e}") from None
+
+
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--maps", default=",".join(MAPS))
-    p.add_argument("--checkpoints", default=str(REPO_ROOT / "checkpoints" / "point"))
-    p.add_argument("--episodes", type=int, default=2048)
-    p.add_argument("--seed", type=int, default=7)
-    p.add_argument("--threads", type=int, default=2)
-    p.add_argument("--out", default=str(REPO_ROOT / "results" / "point" / "tracker_by_moves.json"))
-    args = p.parse_args(argv)
-    if args.episodes < 1:
-        p.error(f"--episodes must be >= 1, got {args.episodes}")
-    torch.set_num_threads(args.threads)
+    cfg = parse_args(argv)
+    torch.set_num_threads(cfg.threads)
     results: dict[str, object] = {}
-    for map_name in args.maps.split(","):
-        checkpoint = Path(args.checkpoints) / map_name / "tracker.pt"
+    for map_name in cfg.maps:
+        checkpoint = Path(cfg.checkpoints) / map_name / "tracker.pt"
         if not checkpoint.exists():
-            p.error(f"no tracker at {checkpoint}")
-        results[map_name] = evaluate_map(checkpoint, map_name, args.episodes, args.seed)
+            build_parser().error(f"no tracker at {checkpoint}")
+        results[map_name] = evaluate_map(checkpoint, map_name, cfg.episodes, cfg.seed)
         print(map_name, results[map_name], flush=True)
     flags = argv if argv is not None else sys.argv[1:]
-    atomic_write_json(args.out, {
+    atomic_write_json(cfg.out, {
         "trackers": results,
-        "episodes": args.episodes,
-        "seed": args.seed,
+        "episodes": cfg.episodes,
+        "seed": cfg.seed,
         "command": " ".join(["python scripts/evaluate_trackers.py", *flags]),
         "git_commit": git_commit(),
     })
-    print(f"wrote {args.out}")
+    print(f"wrote {cfg.out}")
     return 0
 
 
