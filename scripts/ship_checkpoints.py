@@ -12,14 +12,19 @@ from (step, config, dataset hash, git commit). An existing shipped file is kept 
 from __future__ import annotations
 
 import argparse
+import sys
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.checkpoint import export_checkpoint, latest_checkpoint, load_checkpoint  # noqa: E402
-from momo_rl.config import git_commit  # noqa: E402
+from momo_rl.config import ConfigError, config_help, git_commit, parse_flags  # noqa: E402
 from momo_rl.io import atomic_write_bytes, atomic_write_json  # noqa: E402
+
+MAPS = ("four_obstacles", "contour", "apartment")
 
 
 def rel(path: Path) -> str:
@@ -56,16 +61,52 @@ def ship(map_name: str, runs: Path, trackers: Path, dest: Path, overwrite: bool)
     return out
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--maps", default="four_obstacles,contour,apartment")
-    p.add_argument("--runs-dir", default=str(REPO_ROOT / "runs" / "point"))
-    p.add_argument("--trackers-dir", default=str(REPO_ROOT / "runs" / "tracker"))
-    p.add_argument("--out", default=str(REPO_ROOT / "checkpoints" / "point"))
+@dataclass
+class ShipConfig:
+    """The script's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    maps: list[str] = field(default_factory=lambda: list(MAPS))  # --maps a,b,c
+    runs_dir: str = str(REPO_ROOT / "runs" / "point")  # <runs_dir>/<map>/momo-s0
+    trackers_dir: str = str(REPO_ROOT / "runs" / "tracker")  # <trackers_dir>/<map>/tracker.pt
+    out: str = str(REPO_ROOT / "checkpoints" / "point")  # <out>/<map>/{momo,tracker}.pt, source.json
+    overwrite: bool = False  # replace shipped files
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`ShipConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(ShipConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of ShipConfig keys")
+    p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
+    p.add_argument("--runs-dir", help="default runs/point")
+    p.add_argument("--trackers-dir", help="default runs/tracker")
+    p.add_argument("--out", help="default checkpoints/point")
     p.add_argument("--overwrite", action="store_true")
-    args = p.parse_args(argv)
-    for name in args.maps.split(","):
-        out = ship(name, Path(args.runs_dir), Path(args.trackers_dir), Path(args.out), args.overwrite)
+    return p
+
+
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`ShipConfig` keys the given flags set."""
+    given = dict(vars(flags))
+    if "maps" in given:
+        given["maps"] = given["maps"].split(",")
+    return given
+
+
+def parse_args(argv: Sequence[str] | None = None) -> ShipConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`ShipConfig`."""
+    try:
+        return parse_flags(ShipConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
+                           flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"ship_checkpoints: error: {e}") from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = parse_args(argv)
+    for name in cfg.maps:
+        out = ship(name, Path(cfg.runs_dir), Path(cfg.trackers_dir), Path(cfg.out), cfg.overwrite)
         sizes = ", ".join(f"{f.name} {f.stat().st_size / 1e6:.2f} MB" for f in sorted(out.iterdir()))
         print(f"{name}: {out} ({sizes})")
     return 0
