@@ -19,9 +19,13 @@ import argparse
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
+
+from momo_rl.config import ConfigError, config_help, parse_flags
 
 ROLLOUT_DELTAS = (0.0, 0.5, 1.0)
 
@@ -114,21 +118,62 @@ def rollouts_figure(npz: Path, out: Path, method: str = "momo", seed: int = 0, q
     return path, facts
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--eval", type=Path, required=True, help="an evaluate output folder holding plans.npz")
-    p.add_argument("--out", type=Path, default=Path("results/drone/figures"))
-    p.add_argument("--method", default="momo")
-    p.add_argument("--seed-index", type=int, default=0, help="which evaluated checkpoint of the method")
-    p.add_argument("--queries", type=int, default=4, help="queries drawn (the first ones; default 4)")
+@dataclass
+class FiguresConfig:
+    """The script's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    eval: str = ""  # required: an evaluate output folder holding plans.npz
+    out: str = "results/drone/figures"
+    method: str = "momo"
+    seed_index: int = 0  # which evaluated checkpoint of the method
+    queries: int = 4  # queries drawn (the first ones)
+    rollouts: bool = True  # also rollouts_3d.png (--no-rollouts: false)
+
+    def validate(self) -> None:
+        if not self.eval:
+            raise ValueError("the following arguments are required: --eval")
+        if self.queries < 1:
+            raise ValueError(f"--queries must be >= 1, got {self.queries}")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`FiguresConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(FiguresConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of FiguresConfig keys")
+    p.add_argument("--eval", help="required: an evaluate output folder holding plans.npz")
+    p.add_argument("--out", help="default results/drone/figures")
+    p.add_argument("--method", help="default momo")
+    p.add_argument("--seed-index", type=int, help="which evaluated checkpoint of the method (default 0)")
+    p.add_argument("--queries", type=int, help="queries drawn (the first ones; default 4)")
     p.add_argument("--no-rollouts", action="store_true", help="only plans_3d.png (no flights)")
-    args = p.parse_args(argv)
-    if args.queries < 1:
-        p.error(f"--queries must be >= 1, got {args.queries}")
-    npz = args.eval / "plans.npz"
-    print(f"wrote {plans_figure(npz, args.out, args.method, args.seed_index, args.queries)}")
-    if not args.no_rollouts:
-        path, facts = rollouts_figure(npz, args.out, args.method, args.seed_index, args.queries)
+    return p
+
+
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`FiguresConfig` keys the given flags set."""
+    given = dict(vars(flags))
+    if given.pop("no_rollouts", False):
+        given["rollouts"] = False
+    return given
+
+
+def parse_args(argv: Sequence[str] | None = None) -> FiguresConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`FiguresConfig`."""
+    try:
+        return parse_flags(FiguresConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
+                           flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"drone_figures: error: {e}") from None
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = parse_args(argv)
+    npz, out = Path(cfg.eval) / "plans.npz", Path(cfg.out)
+    print(f"wrote {plans_figure(npz, out, cfg.method, cfg.seed_index, cfg.queries)}")
+    if cfg.rollouts:
+        path, facts = rollouts_figure(npz, out, cfg.method, cfg.seed_index, cfg.queries)
         print(f"wrote {path} ({facts['rollouts']} flights, success {facts['success']:.2f}, "
               f"{facts['wall_s']} s)")
     return 0
