@@ -28,13 +28,16 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from momo_rl.config import ConfigError, config_help, parse_flags
 from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("momo", "ivi_sa", "pca_sa", "vip_sa")
+MAPS = ("four_obstacles", "contour", "apartment", "two_routes", "bypass")
 FIGURES = (
     "path_cvar_vs_delta.png",
     "cost_vs_delta.png",
@@ -44,6 +47,24 @@ FIGURES = (
     "routes_retrieval.png",
     "routes_ivi.png",
 )
+
+
+@dataclass
+class BehaviourConfig:
+    """The script's options (``--config FILE``, ``key=value`` or the flags, which win over both)."""
+
+    maps: list[str] = field(default_factory=lambda: list(MAPS))  # --maps a,b,c: the maps to evaluate
+    runs: str = str(REPO / "runs")  # <runs>/<map>/<method>-s<seed>, <runs>/<map>/behaviour_eval
+    out: str = str(REPO / "results" / "point")  # behaviour.json, behaviour.md, summary.json, figures
+    delta: str = "0..1"  # evaluate's Δ grid
+    queries: int = 100
+    bootstrap: int = 1000
+    collect_only: bool = False  # only rebuild the JSON from finished runs
+
+    def validate(self) -> None:
+        for name in ("queries", "bootstrap"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name} must be >= 1, got {getattr(self, name)}")
 
 
 def checkpoints(map_name: str, runs: Path) -> dict[str, list[Path]]:
@@ -61,7 +82,7 @@ def checkpoints(map_name: str, runs: Path) -> dict[str, list[Path]]:
 
 
 def evaluate_argv(
-    map_name: str, found: dict[str, list[Path]], out: Path, args: argparse.Namespace
+    map_name: str, found: dict[str, list[Path]], out: Path, cfg: BehaviourConfig
 ) -> list[str]:
     argv = [
         sys.executable,
@@ -70,13 +91,13 @@ def evaluate_argv(
         "--dataset",
         str(REPO / "data" / map_name),
         "--delta",
-        args.delta,
+        cfg.delta,
         "--queries",
-        str(args.queries),
+        str(cfg.queries),
         "--seed",
         "0",
         "--bootstrap",
-        str(args.bootstrap),
+        str(cfg.bootstrap),
         "--threads",
         "1",
         "--closed-loop",
@@ -95,31 +116,31 @@ def evaluate_argv(
     return argv
 
 
-def run_map(map_name: str, args: argparse.Namespace) -> None:
-    found = checkpoints(map_name, args.runs)
+def run_map(map_name: str, cfg: BehaviourConfig) -> None:
+    found = checkpoints(map_name, Path(cfg.runs))
     if "momo" not in found:
         print(f"[behaviour] {map_name}: no MoMo checkpoint yet, skipped", flush=True)
         return
-    out = args.runs / map_name / "behaviour_eval"
-    argv = evaluate_argv(map_name, found, out, args)
+    out = Path(cfg.runs) / map_name / "behaviour_eval"
+    argv = evaluate_argv(map_name, found, out, cfg)
     print("[behaviour] " + " ".join(argv[1:]), flush=True)
     tic = time.perf_counter()
     subprocess.run(argv, check=True, cwd=REPO)
     stamp = {"argv": argv[1:], "wall_s": round(time.perf_counter() - tic, 1)}
-    (args.runs / map_name / "behaviour_eval.json").write_text(json.dumps(stamp, indent=2))
+    (Path(cfg.runs) / map_name / "behaviour_eval.json").write_text(json.dumps(stamp, indent=2))
 
 
-def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
+def collect(maps: Sequence[str], cfg: BehaviourConfig) -> dict[str, Any]:
     table: dict[str, Any] = {}
     provenance: dict[str, Any] = {}
     for map_name in maps:
-        metrics_path = args.runs / map_name / "behaviour_eval" / "metrics.json"
+        metrics_path = Path(cfg.runs) / map_name / "behaviour_eval" / "metrics.json"
         if not metrics_path.exists():
             continue
         metrics = json.loads(metrics_path.read_text())
         closed = metrics.get("closed_loop")
         table[map_name] = behaviour_from_metrics(metrics, str(metrics_path))
-        stamp = args.runs / map_name / "behaviour_eval.json"
+        stamp = Path(cfg.runs) / map_name / "behaviour_eval.json"
         provenance[map_name] = {
             "run": json.loads(stamp.read_text()) if stamp.exists() else None,
             "closed_loop_diagnostics": (closed or {}).get("diagnostics"),
@@ -137,7 +158,7 @@ def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
                 )
             },
         }
-        figures = args.out / map_name / "behaviour"
+        figures = Path(cfg.out) / map_name / "behaviour"
         figures.mkdir(parents=True, exist_ok=True)
         for name in FIGURES:
             src = metrics_path.parent / name
@@ -147,46 +168,71 @@ def collect(maps: Sequence[str], args: argparse.Namespace) -> dict[str, Any]:
     return {"table": table, "provenance": provenance}
 
 
-def write_paper_table(maps: Sequence[str], args: argparse.Namespace) -> None:
+def write_paper_table(maps: Sequence[str], cfg: BehaviourConfig) -> None:
     """The paper's waypoint-sum table (``summary.json`` / ``summary.md``) from the same evaluations."""
     from momo_rl.evaluation.report import markdown_report, summary_from_metrics
 
     summary = {}
     for map_name in maps:
-        path = args.runs / map_name / "behaviour_eval" / "metrics.json"
+        path = Path(cfg.runs) / map_name / "behaviour_eval" / "metrics.json"
         summary[map_name] = summary_from_metrics(json.loads(path.read_text()), str(path))
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
+    (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
     title = "Point open-loop planning metrics, the paper's protocol (queries outside the decoding support)"
-    (args.out / "summary.md").write_text(markdown_report(summary, title=title))
+    (Path(cfg.out) / "summary.md").write_text(markdown_report(summary, title=title))
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`BehaviourConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(BehaviourConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of BehaviourConfig keys")
+    p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
+    p.add_argument("--runs", help="default runs")
+    p.add_argument("--out", help="default results/point")
+    p.add_argument("--delta", help="default 0..1")
+    p.add_argument("--queries", type=int, help="default 100")
+    p.add_argument("--bootstrap", type=int, help="default 1000")
+    p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
+    return p
+
+
+def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`BehaviourConfig` keys the given flags set."""
+    given = dict(vars(flags))
+    if "maps" in given:
+        given["maps"] = [m.strip() for m in given["maps"].split(",") if m.strip()]
+    return given
+
+
+def parse_args(argv: Sequence[str] | None = None) -> BehaviourConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`BehaviourConfig`."""
+    try:
+        return parse_flags(BehaviourConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
+                           flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"behaviour_report: error: {e}") from None
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--maps", default="four_obstacles,contour,apartment,two_routes,bypass")
-    p.add_argument("--runs", type=Path, default=REPO / "runs")
-    p.add_argument("--out", type=Path, default=REPO / "results" / "point")
-    p.add_argument("--delta", default="0..1")
-    p.add_argument("--queries", type=int, default=100)
-    p.add_argument("--bootstrap", type=int, default=1000)
-    p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
-    args = p.parse_args(argv)
-    maps = [m.strip() for m in args.maps.split(",") if m.strip()]
-    if not args.collect_only:
-        for map_name in maps:
-            run_map(map_name, args)
+    cfg = parse_args(argv)
+    runs, out = Path(cfg.runs), Path(cfg.out)
+    if not cfg.collect_only:
+        for map_name in cfg.maps:
+            run_map(map_name, cfg)
     all_maps = [
-        d.name for d in sorted(args.runs.iterdir()) if (d / "behaviour_eval" / "metrics.json").exists()
+        d.name for d in sorted(runs.iterdir()) if (d / "behaviour_eval" / "metrics.json").exists()
     ]
-    report = collect(all_maps, args)
-    args.out.mkdir(parents=True, exist_ok=True)
+    report = collect(all_maps, cfg)
+    out.mkdir(parents=True, exist_ok=True)
     command = "python scripts/behaviour_report.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    (args.out / "behaviour.json").write_text(json.dumps(report["table"], indent=1))
-    write_paper_table(all_maps, args)
-    (args.out / "behaviour_provenance.json").write_text(
+    (out / "behaviour.json").write_text(json.dumps(report["table"], indent=1))
+    write_paper_table(all_maps, cfg)
+    (out / "behaviour_provenance.json").write_text(
         json.dumps({"command": command, "by_map": report["provenance"]}, indent=1)
     )
-    (args.out / "behaviour.md").write_text(behaviour_markdown(report["table"]))
-    print((args.out / "behaviour.md").read_text())
+    (out / "behaviour.md").write_text(behaviour_markdown(report["table"]))
+    print((out / "behaviour.md").read_text())
     return 0
 
 
