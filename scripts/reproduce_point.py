@@ -42,11 +42,21 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from momo_rl.checkpoint import flatten_config, latest_checkpoint, list_checkpoints
-from momo_rl.config import CONFIG_DIR, REPO_ROOT, ConfigError, git_commit, load_config, to_dict
+from momo_rl.config import (
+    CONFIG_DIR,
+    REPO_ROOT,
+    ConfigError,
+    config_help,
+    git_commit,
+    load_config,
+    parse_flags,
+    to_dict,
+)
 from momo_rl.evaluation.report import (
     load_closed_loop_table,
     load_summary,
@@ -59,69 +69,148 @@ from momo_rl.runs import describe_machine, load_script
 MAPS = ("four_obstacles", "contour", "apartment")
 METHODS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
 REFERENCE = "ivi"
+DATASET_SIZES = ("full", "tiny")
 
 
-def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--maps", default=",".join(MAPS), help=f"comma-separated, from {','.join(MAPS)}")
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {','.join(METHODS)}")
-    p.add_argument("--data-dir", default="data")
-    p.add_argument("--runs-dir", default="runs/point")
-    p.add_argument("--results", default="results/point")
-    p.add_argument("--seeds", default="0", help="training seeds, comma-separated (e.g. 0,1,2)")
-    p.add_argument("--dataset-size", choices=("full", "tiny"), default="full",
-                   help="configs/datasets/<map>.yaml (full, default) or <map>_tiny.yaml")
-    p.add_argument("--data-workers", type=int, default=2,
+@dataclass
+class ReproduceOptions:
+    """The options ``reproduce_point.py`` and ``reproduce.py --env drone`` share (defaults: the Point's):
+    the data, the training runs of every method × seed, the evaluation and the dry run. A ``--flag`` sets the
+    key of its name with ``_`` (``--eval-seed``: ``eval_seed``); ``--no-progress`` is ``progress=false``."""
+
+    methods: list[str] = field(default_factory=lambda: list(METHODS))  # --methods a,b (IvI always added)
+    seeds: list[int] = field(default_factory=lambda: [0])  # --seeds 0,1,2: training seeds
+    data_dir: str = "data"
+    runs_dir: str = "runs/point"
+    results: str = "results/point"
+    dataset_size: str = "full"  # configs/datasets/<map>.yaml (full) or <map>_tiny.yaml (tiny)
+    data_workers: int = 2  # processes generating a dataset (the data do not depend on it)
+    repr_config: list[str] = field(default_factory=list)  # extra train_repr configs after the map's recipe
+    set: list[str] = field(default_factory=list)  # extra train_repr overrides for every run
+    delta: str = "0..1"  # evaluate's Δ grid (0..1: 11 values)
+    queries: int = 100  # evaluation queries per map
+    eval_seed: int = 0  # seed of the query set and bootstrap
+    eval_args: str = ""  # extra evaluate arguments, one shell-quoted string
+    progress: bool = True  # training progress bars (--no-progress: false)
+    dry_run: bool = False  # print the commands, run nothing
+
+    def validate(self) -> None:
+        """Range checks; normalises ``methods`` (first occurrence order) and ``seeds`` (sorted, unique)."""
+        self.methods = checked_choices(self.methods, METHODS, "methods")
+        self.seeds = sorted(set(self.seeds))
+        if not self.seeds:
+            raise ValueError("--seeds needs at least one seed")
+        if self.dataset_size not in DATASET_SIZES:
+            raise ValueError(f"--dataset-size must be one of {', '.join(DATASET_SIZES)}, "
+                             f"got {self.dataset_size!r}")
+        for name in ("data_workers", "queries"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(self, name)}")
+
+
+@dataclass
+class PointConfig(ReproduceOptions):
+    """``reproduce_point.py``'s options (``--config FILE``, ``key=value`` or the flags, which win over
+    both)."""
+
+    maps: list[str] = field(default_factory=lambda: list(MAPS))  # --maps a,b
+    closed_loop: bool = False  # also a SAC tracker per map and evaluate --closed-loop on MoMo's plans
+    trackers_dir: str = "runs/tracker"  # <trackers_dir>/<map>/tracker.pt
+    tracker_set: list[str] = field(default_factory=list)  # extra train_tracker overrides
+    from_checkpoints: str | None = None  # closed loop only, on DIR/<map>/{momo,tracker}.pt (implies it)
+
+    def validate(self) -> None:
+        super().validate()
+        self.maps = checked_choices(self.maps, MAPS, "maps")
+        if self.from_checkpoints:
+            self.closed_loop = True
+
+
+def checked_choices(items: Sequence[str], allowed: Sequence[str], key: str) -> list[str]:
+    """``items`` without repeats, each one of ``allowed`` (else a ValueError naming ``key``)."""
+    bad = [x for x in items if x not in allowed]
+    if bad or not items:
+        raise ValueError(f"{key}: unknown {bad or 'empty list'}; choose from {','.join(allowed)}")
+    return list(dict.fromkeys(items))
+
+
+def add_shared_arguments(p: argparse.ArgumentParser, defaults: ReproduceOptions, recipe: str) -> None:
+    """The flags of :class:`ReproduceOptions` (``recipe``: the train_repr config they add to), each default
+    shown from ``defaults``; the parser must set ``argument_default=SUPPRESS``."""
+    p.add_argument("--config", action="append", metavar="FILE",
+                   help="a YAML file of config keys (see below); repeatable, later files win")
+    p.add_argument("--methods", help=f"comma-separated, from {','.join(METHODS)} (default: all)")
+    p.add_argument("--seeds", help="training seeds, comma-separated (e.g. 0,1,2; default 0)")
+    p.add_argument("--data-dir", help=f"default {defaults.data_dir}")
+    p.add_argument("--runs-dir", help=f"default {defaults.runs_dir}")
+    p.add_argument("--results", help=f"default {defaults.results}")
+    p.add_argument("--data-workers", type=int,
                    help="processes generating a dataset (the data do not depend on it; default 2)")
-    p.add_argument("--repr-config", action="append", default=[], metavar="YAML",
-                   help="extra train_repr config after configs/repr/<map>.yaml (e.g. configs/repr/gpu.yaml)")
-    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+    p.add_argument("--repr-config", action="append", metavar="YAML",
+                   help=f"extra train_repr config after {recipe} (e.g. configs/repr/gpu.yaml)")
+    p.add_argument("--set", nargs="+", action="extend", metavar="KEY=VALUE",
                    help="extra train_repr overrides for every run (e.g. steps=5000 device=cuda)")
-    p.add_argument("--delta", default="0..1", help="evaluate's Δ grid (default 0..1: 11 values)")
-    p.add_argument("--queries", type=int, default=100, help="evaluation queries per map (default 100)")
-    p.add_argument("--eval-seed", type=int, default=0, help="seed of the query set and bootstrap")
-    p.add_argument("--eval-args", default="", help="extra evaluate arguments, one shell-quoted string")
+    p.add_argument("--delta", help="evaluate's Δ grid (default 0..1: 11 values)")
+    p.add_argument("--queries", type=int, help=f"evaluation queries (default {defaults.queries})")
+    p.add_argument("--eval-seed", type=int, help="seed of the query set and bootstrap")
+    p.add_argument("--eval-args", help="extra evaluate arguments, one shell-quoted string")
+    p.add_argument("--no-progress", action="store_true", help="no training progress bars")
+    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
+
+
+def shared_flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The config keys the given flags set: comma lists as lists, ``--no-progress`` as ``progress``."""
+    given = dict(vars(flags))
+    for key in ("maps", "methods"):
+        if key in given:
+            given[key] = [x.strip() for x in given[key].split(",") if x.strip()]
+    if "seeds" in given:
+        try:
+            given["seeds"] = [int(x) for x in given["seeds"].split(",") if x.strip()]
+        except ValueError:
+            raise ConfigError(f"--seeds must be comma-separated ints, got {given['seeds']!r}") from None
+    if given.pop("no_progress", False):
+        given["progress"] = False
+    return given
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The flags: a thin layer over :class:`PointConfig` (only the flags given are set)."""
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(PointConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p.add_argument("--maps", help=f"comma-separated, from {','.join(MAPS)} (default: all)")
+    add_shared_arguments(p, PointConfig(), "configs/repr/<map>.yaml")
+    p.add_argument("--dataset-size", choices=DATASET_SIZES,
+                   help="configs/datasets/<map>.yaml (full, default) or <map>_tiny.yaml")
     p.add_argument("--closed-loop", action="store_true",
                    help="also train (if missing) a SAC tracker per map and run evaluate --closed-loop on "
                         "MoMo's plans; writes <results>/closed_loop.json")
-    p.add_argument("--trackers-dir", default="runs/tracker",
-                   help="<dir>/<map>/tracker.pt (default runs/tracker)")
-    p.add_argument("--tracker-set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
+    p.add_argument("--trackers-dir", help="<dir>/<map>/tracker.pt (default runs/tracker)")
+    p.add_argument("--tracker-set", nargs="+", action="extend", metavar="KEY=VALUE",
                    help="extra train_tracker overrides (e.g. steps=20000)")
     p.add_argument("--from-checkpoints", metavar="DIR",
                    help="closed loop only, on pretrained checkpoints DIR/<map>/{momo,tracker}.pt (the "
                         "shipped ones: checkpoints/point): no training, no open-loop table; implies "
                         "--closed-loop")
-    p.add_argument("--no-progress", action="store_true", help="no training progress bars")
-    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
-    args = p.parse_args(argv)
-    args.maps = _choices(args.maps, MAPS, "--maps")
-    args.methods = _choices(args.methods, METHODS, "--methods")
+    return p
+
+
+def parse_args(argv: Sequence[str] | None = None) -> PointConfig:
+    """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`PointConfig`; a bad
+    key or value is a one-line ``SystemExit``, missing shipped checkpoints an argparse error."""
+    parser = build_parser()
     try:
-        args.seeds = sorted({int(s) for s in args.seeds.split(",") if s.strip()})
-    except ValueError:
-        p.error(f"--seeds must be comma-separated ints, got {args.seeds!r}")
-    if not args.seeds:
-        p.error("--seeds needs at least one seed")
-    if args.data_workers < 1:
-        p.error(f"--data-workers must be >= 1, got {args.data_workers}")
-    if args.queries < 1:
-        p.error(f"--queries must be >= 1, got {args.queries}")
-    if args.from_checkpoints:
-        args.closed_loop = True
-        for map_name in args.maps:
+        cfg = parse_flags(PointConfig, parser, list(sys.argv[1:] if argv is None else argv),
+                          shared_flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"reproduce_point: error: {e}") from None
+    if cfg.from_checkpoints:
+        for map_name in cfg.maps:
             for name in ("momo.pt", "tracker.pt"):
-                if not (path := Path(args.from_checkpoints) / map_name / name).is_file():
-                    p.error(f"--from-checkpoints: {path} does not exist")
-    return args
-
-
-def _choices(text: str, allowed: Sequence[str], flag: str) -> list[str]:
-    items = [x.strip() for x in text.split(",") if x.strip()]
-    bad = [x for x in items if x not in allowed]
-    if bad or not items:
-        raise SystemExit(f"{flag}: unknown {bad or 'empty list'}; choose from {','.join(allowed)}")
-    return list(dict.fromkeys(items))
+                if not (path := Path(cfg.from_checkpoints) / map_name / name).is_file():
+                    parser.error(f"--from-checkpoints: {path} does not exist")
+    return cfg
 
 
 def _rel(path: Path) -> str:
@@ -132,9 +221,9 @@ def _rel(path: Path) -> str:
 class Pipeline:
     """Runs (or, dry, prints) the commands and keeps the provenance."""
 
-    def __init__(self, args: argparse.Namespace) -> None:
-        self.args = args
-        self.runs = Path(args.runs_dir)
+    def __init__(self, cfg: ReproduceOptions) -> None:
+        self.cfg = cfg
+        self.runs = Path(cfg.runs_dir)
         self.log: list[dict[str, Any]] = []
         self.timings_file = self.runs / "timings.json"
         self.timings: dict[str, float] = (json.loads(self.timings_file.read_text())
@@ -148,8 +237,8 @@ class Pipeline:
         if skip:
             print(f"[skip: {skip}] {text}", flush=True)
             return
-        print(f"{'[dry-run] ' if self.args.dry_run else '$ '}{text}", flush=True)
-        if self.args.dry_run:
+        print(f"{'[dry-run] ' if self.cfg.dry_run else '$ '}{text}", flush=True)
+        if self.cfg.dry_run:
             return
         t0 = time.perf_counter()
         subprocess.run(argv, check=True)
@@ -166,11 +255,11 @@ class Pipeline:
 
     # -- 1. data --------------------------------------------------------------------------------------
     def dataset(self, map_name: str) -> Path:
-        suffix = "" if self.args.dataset_size == "full" else "_tiny"
-        path = Path(self.args.data_dir) / f"{map_name}{suffix}"
+        suffix = "" if self.cfg.dataset_size == "full" else "_tiny"
+        path = Path(self.cfg.data_dir) / f"{map_name}{suffix}"
         config = CONFIG_DIR / "datasets" / f"{map_name}{suffix}.yaml"
         argv = [sys.executable, _rel(REPO_ROOT / "datasets" / "generate.py"), "--config", _rel(config),
-                f"out={path}", f"workers={self.args.data_workers}"]
+                f"out={path}", f"workers={self.cfg.data_workers}"]
         if (path / "meta.json").exists():
             self.command(argv, f"{map_name}/dataset", "dataset exists")
         elif path.exists() and any(path.iterdir()):
@@ -184,10 +273,10 @@ class Pipeline:
     def train(self, map_name: str, method: str, seed: int, dataset: Path) -> Path:
         train_repr = load_script("train_repr.py")  # a repo-root script, not a package module
         run_dir = self.runs / map_name / f"{method}-s{seed}"
-        files = [CONFIG_DIR / "repr" / f"{map_name}.yaml", *map(Path, self.args.repr_config)]
+        files = [CONFIG_DIR / "repr" / f"{map_name}.yaml", *map(Path, self.cfg.repr_config)]
         overrides = [f"model.kind={method}", f"seed={seed}", f"dataset={dataset}", f"out_dir={run_dir}",
-                     *self.args.set]
-        if self.args.no_progress:
+                     *self.cfg.set]
+        if not self.cfg.progress:
             overrides.append("progress=false")
         cfg = load_config(train_repr.Config, files, overrides)
         steps = cfg.steps
@@ -226,8 +315,8 @@ class Pipeline:
             argv += ["--checkpoints", *named]
         for r in runs[REFERENCE]:
             argv += ["--ivi", _rel(r)]
-        argv += ["--dataset", str(dataset), "--delta", self.args.delta, "--queries", str(self.args.queries),
-                 "--seed", str(self.args.eval_seed), *shlex.split(self.args.eval_args), "--out", str(out)]
+        argv += ["--dataset", str(dataset), "--delta", self.cfg.delta, "--queries", str(self.cfg.queries),
+                 "--seed", str(self.cfg.eval_seed), *shlex.split(self.cfg.eval_args), "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for d in runs.values()
                                                           for r in d if r.exists()),
                   "code": git_commit()}  # a new commit re-evaluates (committed code is what results cite)
@@ -241,17 +330,18 @@ class Pipeline:
             self.command(argv, key, "evaluated with these checkpoints")
             return out
         self.command(argv + (["--overwrite"] if out.exists() else []), key)
-        if not self.args.dry_run:
+        if not self.cfg.dry_run:
             atomic_write_json(stamp, inputs)
         return out
 
 
     # -- 4. closed loop (beyond the paper) -------------------------------------------------------------
-    def tracker(self, map_name: str) -> Path:
-        out = Path(self.args.trackers_dir) / map_name
+    def tracker(self, map_name: str, trackers_dir: str, overrides: Sequence[str]) -> Path:
+        """``<trackers_dir>/<map>/tracker.pt``, trained (with train_tracker ``overrides``) when missing."""
+        out = Path(trackers_dir) / map_name
         argv = [sys.executable, _rel(REPO_ROOT / "train_tracker.py"), "--config",
                 _rel(CONFIG_DIR / "tracker" / "point.yaml"), f"env.map={map_name}", "seed=0", f"out={out}",
-                *self.args.tracker_set]
+                *overrides]
         if (out / "tracker.pt").exists():
             self.command(argv, f"{map_name}/tracker", "tracker trained")
         else:
@@ -261,9 +351,9 @@ class Pipeline:
     def closed_loop(self, map_name: str, dataset: Path, momo: list[Path], tracker: Path) -> Path:
         out = self.runs / map_name / "eval_closed_loop"
         argv = [sys.executable, "-m", "momo_rl.evaluation.cli", "--checkpoints",
-                *[f"momo={_rel(r)}" for r in momo], "--dataset", str(dataset), "--delta", self.args.delta,
-                "--queries", str(self.args.queries), "--seed", str(self.args.eval_seed),
-                *shlex.split(self.args.eval_args), "--closed-loop", "--tracker", str(tracker),
+                *[f"momo={_rel(r)}" for r in momo], "--dataset", str(dataset), "--delta", self.cfg.delta,
+                "--queries", str(self.cfg.queries), "--seed", str(self.cfg.eval_seed),
+                *shlex.split(self.cfg.eval_args), "--closed-loop", "--tracker", str(tracker),
                 "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
                                                           for r in momo),
@@ -299,41 +389,29 @@ def write_closed_loop(results: Path, closed: dict[str, Path], provenance: dict[s
     return write_closed_loop_report(results, tables, provenance)
 
 
-def main(argv: Sequence[str] | None = None) -> int:
-    args = parse_args(argv)
-    pipe = Pipeline(args)
-    methods = list(dict.fromkeys([*args.methods, REFERENCE]))  # IvI: the SSE reference
-    results = Path(args.results)
-    evaluated: dict[str, Path] = {}
+def closed_loop_from_checkpoints(cfg: PointConfig, pipe: Pipeline, argv: Sequence[str] | None) -> int:
+    """``--from-checkpoints``: each map's closed-loop evaluation of the shipped MoMo and tracker, reported."""
+    assert cfg.from_checkpoints is not None
     closed: dict[str, Path] = {}
-    datasets: dict[str, Path] = {}
-    trained: dict[str, dict[str, Path]] = {}
-    t0 = time.perf_counter()
-    if args.from_checkpoints:
-        for map_name in args.maps:
-            ckpts = Path(args.from_checkpoints) / map_name
-            closed[map_name] = pipe.closed_loop(map_name, pipe.dataset(map_name), [ckpts / "momo.pt"],
-                                                ckpts / "tracker.pt")
-        if args.dry_run:
-            return 0
-        provenance = {"command": _command(argv), "commands": pipe.log,
-                      "from_checkpoints": args.from_checkpoints, "queries": args.queries,
-                      "eval_seed": args.eval_seed, "delta_grid": args.delta, "wall_s": pipe.timings,
-                      "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
-        paths = write_closed_loop(results, closed, provenance)
-        print(paths["closed_loop_markdown"].read_text())
-        print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    for map_name in cfg.maps:
+        ckpts = Path(cfg.from_checkpoints) / map_name
+        closed[map_name] = pipe.closed_loop(map_name, pipe.dataset(map_name), [ckpts / "momo.pt"],
+                                            ckpts / "tracker.pt")
+    if cfg.dry_run:
         return 0
-    for map_name in args.maps:
-        dataset = datasets[map_name] = pipe.dataset(map_name)
-        runs = {m: [pipe.train(map_name, m, s, dataset) for s in args.seeds] for m in methods}
-        trained[map_name] = {f"{m}-s{s}": r for m, dirs in runs.items() for s, r in zip(args.seeds, dirs)}
-        evaluated[map_name] = pipe.evaluate(map_name, dataset, runs)
-        if args.closed_loop and "momo" in runs:
-            closed[map_name] = pipe.closed_loop(map_name, dataset, runs["momo"], pipe.tracker(map_name))
-    if args.dry_run:
-        return 0
+    provenance = {"command": _command(argv), "commands": pipe.log,
+                  "from_checkpoints": cfg.from_checkpoints, "queries": cfg.queries,
+                  "eval_seed": cfg.eval_seed, "delta_grid": cfg.delta, "wall_s": pipe.timings,
+                  "machine": machine(), "date": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())}
+    paths = write_closed_loop(Path(cfg.results), closed, provenance)
+    print(paths["closed_loop_markdown"].read_text())
+    print(f"wrote {', '.join(str(p) for p in paths.values())}")
+    return 0
 
+
+def summarise(evaluated: dict[str, Path], results: Path, methods: Sequence[str]) -> dict[str, Any]:
+    """``{map: {method: row}}`` of the evaluations; each map's metrics.json and plots copied to
+    ``results``."""
     summary: dict[str, Any] = {}
     for map_name, eval_dir in evaluated.items():
         summary[map_name] = {m: row for m, row in load_summary(eval_dir / "metrics.json").items()
@@ -342,19 +420,26 @@ def main(argv: Sequence[str] | None = None) -> int:
         copy.mkdir(parents=True, exist_ok=True)
         for f in [eval_dir / "metrics.json", *sorted(eval_dir.glob("*.png"))]:
             shutil.copy2(f, copy / f.name)
+    return summary
+
+
+def provenance_of(cfg: PointConfig, pipe: Pipeline, argv: Sequence[str] | None, evaluated: dict[str, Path],
+                  datasets: dict[str, Path], trained: dict[str, dict[str, Path]], t0: float
+                  ) -> dict[str, Any]:
+    """What provenance.json records of a reproduction: commands, seeds, steps, datasets, wall times."""
     steps = {map_name: {name: (list_checkpoints(r)[-1][0] if list_checkpoints(r) else None)
                         for name, r in runs.items()} for map_name, runs in trained.items()}
     protocol = json.loads((next(iter(evaluated.values())) / "metrics.json").read_text())["protocol"]
-    provenance = {
+    return {
         "command": _command(argv),
         "commands": pipe.log,
-        "seeds": args.seeds,
-        "eval_seed": args.eval_seed,
-        "queries": args.queries,
-        "delta_grid": f"{args.delta} ({len(protocol['deltas'])} values)",
-        "dataset_size": args.dataset_size,
-        "repr_configs": args.repr_config,
-        "repr_overrides": args.set,
+        "seeds": cfg.seeds,
+        "eval_seed": cfg.eval_seed,
+        "queries": cfg.queries,
+        "delta_grid": f"{cfg.delta} ({len(protocol['deltas'])} values)",
+        "dataset_size": cfg.dataset_size,
+        "repr_configs": cfg.repr_config,
+        "repr_overrides": cfg.set,
         "steps": steps,
         "datasets": {m: dataset_facts(d) for m, d in datasets.items()},
         "wall_s": pipe.timings,
@@ -364,14 +449,45 @@ def main(argv: Sequence[str] | None = None) -> int:
         "summary_schema": "{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}, seed means",
         "sse_reference": REFERENCE,
         "runs_dir": str(pipe.runs),
-        "data_dir": args.data_dir,
+        "data_dir": cfg.data_dir,
     }
+
+
+def reproduce_maps(cfg: PointConfig, pipe: Pipeline, argv: Sequence[str] | None) -> int:
+    """Data, training and evaluation of every map (and its closed loop), then the reports."""
+    methods = list(dict.fromkeys([*cfg.methods, REFERENCE]))  # IvI: the SSE reference
+    results = Path(cfg.results)
+    evaluated: dict[str, Path] = {}
+    closed: dict[str, Path] = {}
+    datasets: dict[str, Path] = {}
+    trained: dict[str, dict[str, Path]] = {}
+    t0 = time.perf_counter()
+    for map_name in cfg.maps:
+        dataset = datasets[map_name] = pipe.dataset(map_name)
+        runs = {m: [pipe.train(map_name, m, s, dataset) for s in cfg.seeds] for m in methods}
+        trained[map_name] = {f"{m}-s{s}": r for m, dirs in runs.items() for s, r in zip(cfg.seeds, dirs)}
+        evaluated[map_name] = pipe.evaluate(map_name, dataset, runs)
+        if cfg.closed_loop and "momo" in runs:
+            tracker = pipe.tracker(map_name, cfg.trackers_dir, cfg.tracker_set)
+            closed[map_name] = pipe.closed_loop(map_name, dataset, runs["momo"], tracker)
+    if cfg.dry_run:
+        return 0
+    summary = summarise(evaluated, results, methods)
+    provenance = provenance_of(cfg, pipe, argv, evaluated, datasets, trained, t0)
     paths = write_report(results, summary, provenance)
     if closed:
         paths.update(write_closed_loop(results, closed, provenance))
     print(paths["markdown"].read_text())
     print(f"wrote {', '.join(str(p) for p in paths.values())}")
     return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    cfg = parse_args(argv)
+    pipe = Pipeline(cfg)
+    if cfg.from_checkpoints:
+        return closed_loop_from_checkpoints(cfg, pipe, argv)
+    return reproduce_maps(cfg, pipe, argv)
 
 
 if __name__ == "__main__":
