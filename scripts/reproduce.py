@@ -25,6 +25,7 @@ command printed before it runs:
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import shlex
 import shutil
@@ -32,19 +33,22 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from momo_rl.checkpoint import list_checkpoints
-from momo_rl.config import REPO_ROOT, ConfigError
+from momo_rl.config import REPO_ROOT, ConfigError, config_help, parse_flags
 from momo_rl.evaluation.behaviour import write_env_report
 from momo_rl.runs import load_script
 
 ENVS = ("drone", "point")
 ENV = "drone"
-METHODS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
 REFERENCE = "ivi"
 CLOSED_LOOP = ("--closed-loop", "--layers", "none,geometry_detour")
+
+# the shared options, Pipeline and provenance helpers (a repo script, not a package module)
+reproduce_point = load_script("scripts/reproduce_point.py")
 
 
 def split_env(argv: Sequence[str] | None) -> tuple[str, list[str]]:
@@ -60,53 +64,57 @@ def split_env(argv: Sequence[str] | None) -> tuple[str, list[str]]:
     return known.env, rest
 
 
+@dataclass
+class DroneConfig(reproduce_point.ReproduceOptions):
+    """``reproduce.py --env drone``'s options (``--config FILE``, ``key=value`` or the flags, which win over
+    both): reproduce_point's shared options with the Drone's defaults, and the figures."""
+
+    runs_dir: str = "runs"  # runs go to <runs_dir>/drone/<method>-s<seed>
+    results: str = "results/drone"
+    queries: int = 50
+    figure_queries: int = 4  # queries in the 3-D figures
+    figures: bool = True  # the 3-D figures (--no-figures: false)
+    collect_only: str | None = None  # only write the reports (and figures) from the finished evaluation here
+
+    def validate(self) -> None:
+        super().validate()
+        if self.figure_queries < 1:
+            raise ValueError(f"--figure-queries must be >= 1, got {self.figure_queries}")
+
+
 def drone_parser() -> argparse.ArgumentParser:
+    """The Drone's flags: a thin layer over :class:`DroneConfig` (only the flags given are set)."""
     p = argparse.ArgumentParser(prog="reproduce.py --env drone", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--methods", default=",".join(METHODS), help=f"comma-separated, from {','.join(METHODS)}")
-    p.add_argument("--seeds", default="0", help="training seeds, comma-separated (e.g. 0,1,2)")
-    p.add_argument("--data-dir", default="data")
-    p.add_argument("--runs-dir", default="runs", help="runs go to <runs-dir>/drone/<method>-s<seed>")
-    p.add_argument("--results", default="results/drone")
-    p.add_argument("--data-workers", type=int, default=2, help="processes generating the dataset")
-    p.add_argument("--repr-config", action="append", default=[], metavar="YAML",
-                   help="extra train_repr config after configs/repr/drone.yaml (e.g. configs/repr/gpu.yaml)")
-    p.add_argument("--set", nargs="+", action="extend", default=[], metavar="KEY=VALUE",
-                   help="extra train_repr overrides for every run (e.g. steps=5000 device=cuda)")
-    p.add_argument("--delta", default="0..1", help="evaluate's Δ grid (default 0..1: 11 values)")
-    p.add_argument("--queries", type=int, default=50, help="evaluation queries (default 50)")
-    p.add_argument("--eval-seed", type=int, default=0, help="seed of the query set and bootstrap")
-    p.add_argument("--eval-args", default="", help="extra evaluate arguments, one shell-quoted string")
-    p.add_argument("--figure-queries", type=int, default=4, help="queries in the 3-D figures (default 4)")
+                                formatter_class=argparse.RawDescriptionHelpFormatter,
+                                epilog=config_help(DroneConfig) + "\n\nexplicit flags win over --config "
+                                "files and key=value", argument_default=argparse.SUPPRESS)
+    reproduce_point.add_shared_arguments(p, DroneConfig(), "configs/repr/drone.yaml")
+    p.add_argument("--figure-queries", type=int, help="queries in the 3-D figures (default 4)")
     p.add_argument("--no-figures", action="store_true", help="no 3-D figures")
-    p.add_argument("--no-progress", action="store_true", help="no training progress bars")
-    p.add_argument("--collect-only", metavar="DIR", type=Path,
+    p.add_argument("--collect-only", metavar="DIR",
                    help="only write the reports (and figures) from the finished evaluation in DIR")
-    p.add_argument("--dry-run", action="store_true", help="print the commands, run nothing")
     return p
 
 
-def parse_drone(argv: Sequence[str]) -> argparse.Namespace:
+def drone_flag_values(flags: argparse.Namespace) -> dict[str, Any]:
+    """The :class:`DroneConfig` keys the given flags set."""
+    given = reproduce_point.shared_flag_values(flags)
+    if given.pop("no_figures", False):
+        given["figures"] = False
+    return given
+
+
+def parse_drone(argv: Sequence[str]) -> DroneConfig:
+    """The Drone's command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`DroneConfig`;
+    a bad key or value is a one-line ``SystemExit``."""
     p = drone_parser()
-    args = p.parse_args(argv)
-    methods = [m.strip() for m in args.methods.split(",") if m.strip()]
-    if not methods or set(methods) - set(METHODS):
-        p.error(f"--methods: unknown {sorted(set(methods) - set(METHODS)) or 'empty list'}; "
-                f"choose from {','.join(METHODS)}")
-    args.methods = list(dict.fromkeys([*methods, REFERENCE]))  # IvI: the SSE reference
     try:
-        args.seeds = sorted({int(s) for s in args.seeds.split(",") if s.strip()})
-    except ValueError:
-        p.error(f"--seeds must be comma-separated ints, got {args.seeds!r}")
-    if not args.seeds:
-        p.error("--seeds needs at least one seed")
-    for flag, value in (("--queries", args.queries), ("--figure-queries", args.figure_queries),
-                        ("--data-workers", args.data_workers)):
-        if value < 1:
-            p.error(f"{flag} must be >= 1, got {value}")
-    if args.collect_only is not None and not (args.collect_only / "metrics.json").is_file():
-        p.error(f"--collect-only: {args.collect_only / 'metrics.json'} does not exist")
-    return args
+        cfg = parse_flags(DroneConfig, p, argv, drone_flag_values)
+    except ConfigError as e:
+        raise SystemExit(f"reproduce: error: {e}") from None
+    if cfg.collect_only is not None and not (Path(cfg.collect_only) / "metrics.json").is_file():
+        p.error(f"--collect-only: {Path(cfg.collect_only) / 'metrics.json'} does not exist")
+    return cfg
 
 
 def hand_over_point(rest: Sequence[str]) -> int:
@@ -116,16 +124,11 @@ def hand_over_point(rest: Sequence[str]) -> int:
     return subprocess.run(argv).returncode
 
 
-def point_pipeline(args: argparse.Namespace) -> Any:
-    """reproduce_point's Pipeline (run or print a command, resume, timings), set up for the Drone."""
-    reproduce_point = load_script("scripts/reproduce_point.py")
-    eval_args = shlex.join([*CLOSED_LOOP, *shlex.split(args.eval_args)])
-    settings = argparse.Namespace(
-        dry_run=args.dry_run, runs_dir=args.runs_dir, data_dir=args.data_dir, dataset_size="full",
-        data_workers=args.data_workers, repr_config=args.repr_config, set=args.set,
-        no_progress=args.no_progress, delta=args.delta, queries=args.queries, eval_seed=args.eval_seed,
-        eval_args=eval_args)
-    return reproduce_point.Pipeline(settings)
+def point_pipeline(cfg: DroneConfig) -> Any:
+    """reproduce_point's Pipeline (run or print a command, resume, timings), set up for the Drone: its
+    evaluation adds the closed loop."""
+    eval_args = shlex.join([*CLOSED_LOOP, *shlex.split(cfg.eval_args)])
+    return reproduce_point.Pipeline(dataclasses.replace(cfg, eval_args=eval_args))
 
 
 def train(pipe: Any, method: str, seed: int, dataset: Path) -> Path:
@@ -137,24 +140,24 @@ def train(pipe: Any, method: str, seed: int, dataset: Path) -> Path:
         pipe.log.append({"command": text, "status": "skipped: DONE marker"})
         return run_dir
     pipe.train(ENV, method, seed, dataset)
-    if not pipe.args.dry_run:
+    if not pipe.cfg.dry_run:
         (run_dir / "DONE").touch()
     return run_dir
 
 
-def figures(eval_dir: Path, results: Path, args: argparse.Namespace) -> dict[str, Any]:
+def figures(eval_dir: Path, results: Path, cfg: DroneConfig) -> dict[str, Any]:
     """results/figures/plans_3d.png and rollouts_3d.png from the evaluation's plans.npz (MoMo, seed 0)."""
     out = results / "figures"
-    if args.no_figures:
+    if not cfg.figures:
         return {"skipped": "--no-figures"}
-    if args.dry_run:
+    if cfg.dry_run:
         print(f"[dry-run] figures: {eval_dir / 'plans.npz'} -> {out}/plans_3d.png, rollouts_3d.png",
               flush=True)
         return {}
     drone_figures = load_script("scripts/drone_figures.py")
     npz = eval_dir / "plans.npz"
-    plans = drone_figures.plans_figure(npz, out, queries=args.figure_queries)
-    rollouts, facts = drone_figures.rollouts_figure(npz, out, queries=args.figure_queries)
+    plans = drone_figures.plans_figure(npz, out, queries=cfg.figure_queries)
+    rollouts, facts = drone_figures.rollouts_figure(npz, out, queries=cfg.figure_queries)
     print(f"wrote {plans}, {rollouts}", flush=True)
     return {"plans_3d": str(plans), "rollouts_3d": str(rollouts), "flights": facts}
 
@@ -182,10 +185,10 @@ def _now() -> str:
     return time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime())
 
 
-def collect_only(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+def collect_only(cfg: DroneConfig, argv: Sequence[str] | None) -> int:
     """Reports (and figures) of an evaluation made elsewhere: its metrics.json's protocol as provenance."""
-    reproduce_point = load_script("scripts/reproduce_point.py")
-    eval_dir, results = args.collect_only, Path(args.results)
+    assert cfg.collect_only is not None
+    eval_dir, results = Path(cfg.collect_only), Path(cfg.results)
     metrics = json.loads((eval_dir / "metrics.json").read_text())
     protocol = metrics.get("protocol") or {}
     provenance = {
@@ -200,37 +203,37 @@ def collect_only(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
         "machine": reproduce_point.machine(),
         "date": _now(),
     }
-    if args.dry_run:
+    if cfg.dry_run:
         print(f"[dry-run] reports of {eval_dir} -> {results}", flush=True)
         return 0
-    provenance["figures"] = figures(eval_dir, results, args)
+    provenance["figures"] = figures(eval_dir, results, cfg)
     write_results(eval_dir, results, provenance)
     return 0
 
 
-def reproduce_drone(args: argparse.Namespace, argv: Sequence[str] | None) -> int:
+def reproduce_drone(cfg: DroneConfig, argv: Sequence[str] | None) -> int:
     t0 = time.perf_counter()
-    pipe = point_pipeline(args)
+    pipe = point_pipeline(cfg)
     dataset = pipe.dataset(ENV)
-    runs = {m: [train(pipe, m, s, dataset) for s in args.seeds] for m in args.methods}
+    methods = list(dict.fromkeys([*cfg.methods, REFERENCE]))  # IvI: the SSE reference
+    runs = {m: [train(pipe, m, s, dataset) for s in cfg.seeds] for m in methods}
     eval_dir = pipe.evaluate(ENV, dataset, runs)
-    results = Path(args.results)
-    figure_facts = figures(eval_dir, results, args)
-    if args.dry_run:
+    results = Path(cfg.results)
+    figure_facts = figures(eval_dir, results, cfg)
+    if cfg.dry_run:
         return 0
-    reproduce_point = load_script("scripts/reproduce_point.py")
     protocol = json.loads((eval_dir / "metrics.json").read_text())["protocol"]
     provenance = {
         "command": _command(argv),
         "commands": pipe.log,
-        "seeds": args.seeds,
-        "eval_seed": args.eval_seed,
-        "queries": args.queries,
-        "delta_grid": f"{args.delta} ({len(protocol['deltas'])} values)",
-        "repr_configs": args.repr_config,
-        "repr_overrides": args.set,
+        "seeds": cfg.seeds,
+        "eval_seed": cfg.eval_seed,
+        "queries": cfg.queries,
+        "delta_grid": f"{cfg.delta} ({len(protocol['deltas'])} values)",
+        "repr_configs": cfg.repr_config,
+        "repr_overrides": cfg.set,
         "steps": {f"{m}-s{s}": (list_checkpoints(r)[-1][0] if list_checkpoints(r) else None)
-                  for m, dirs in runs.items() for s, r in zip(args.seeds, dirs)},
+                  for m, dirs in runs.items() for s, r in zip(cfg.seeds, dirs)},
         "dataset": reproduce_point.dataset_facts(dataset),
         "wall_s": {k: v for k, v in pipe.timings.items() if k.startswith(f"{ENV}/")},
         "this_call_wall_s": round(time.perf_counter() - t0, 1),
@@ -239,8 +242,8 @@ def reproduce_drone(args: argparse.Namespace, argv: Sequence[str] | None) -> int
         "summary_schema": "{env: {method: {delta_c, spearman_rho, r_norm, sse_ratio}}}, seed means",
         "sse_reference": REFERENCE,
         "figures": figure_facts,
-        "runs_dir": str(Path(args.runs_dir) / ENV),
-        "data_dir": args.data_dir,
+        "runs_dir": str(Path(cfg.runs_dir) / ENV),
+        "data_dir": cfg.data_dir,
     }
     write_results(eval_dir, results, provenance)
     return 0
@@ -250,10 +253,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     env, rest = split_env(argv)
     if env == "point":
         return hand_over_point(rest)
-    args = parse_drone(rest)
-    if args.collect_only is not None:
-        return collect_only(args, argv)
-    return reproduce_drone(args, argv)
+    cfg = parse_drone(rest)
+    if cfg.collect_only is not None:
+        return collect_only(cfg, argv)
+    return reproduce_drone(cfg, argv)
 
 
 if __name__ == "__main__":
