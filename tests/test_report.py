@@ -116,12 +116,14 @@ def test_write_report_keeps_the_summary_schema_exact(metrics, tmp_path) -> None:
 
 def load_reproduce_script():
     import importlib.util
+    import sys
 
     from momo_rl.config import REPO_ROOT
 
     path = REPO_ROOT / "scripts" / "reproduce_point.py"
     spec = importlib.util.spec_from_file_location("reproduce_point", path)
     module = importlib.util.module_from_spec(spec)
+    sys.modules["reproduce_point"] = module  # dataclasses look their module up while the file executes
     spec.loader.exec_module(module)
     return module
 
