@@ -182,6 +182,41 @@ def parse_flags(schema: type[T], parser: argparse.ArgumentParser, argv: Sequence
     return load_config(schema, files, overrides, flag_values(namespace))
 
 
+class UsageExit(SystemExit):
+    """A bad command line, already printed as one line: exit status 2; ``str()`` is the message."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(2)
+        self.message = message
+
+    def __str__(self) -> str:
+        return self.message
+
+
+def flag_parser(schema: type, doc: str | None, prog: str | None = None) -> argparse.ArgumentParser:
+    """The parser of a script whose flags are a thin layer over ``schema`` (see :func:`parse_flags`): only
+    the flags given are set, ``--config FILE`` is repeatable, ``--help`` lists every key and its default."""
+    epilog = config_help(schema) + "\n\nexplicit flags win over --config files and key=value"
+    p = argparse.ArgumentParser(prog=prog, description=doc, epilog=epilog, argument_default=argparse.SUPPRESS,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--config", action="append", metavar="FILE", help=f"a YAML file of {schema.__name__} keys")
+    return p
+
+
+def parse_command_line(schema: type[T], parser: argparse.ArgumentParser, argv: Sequence[str] | None,
+                       flag_values: Callable[[argparse.Namespace], Mapping[str, Any]], prog: str) -> T:
+    """:func:`parse_flags` of ``argv`` (default ``sys.argv[1:]``) for a script: a bad key or value is printed
+    as one line ``<prog>: error: ...`` and raised as :class:`UsageExit` (exit status 2)."""
+    import sys
+
+    try:
+        return parse_flags(schema, parser, list(sys.argv[1:] if argv is None else argv), flag_values)
+    except ConfigError as e:
+        message = f"{prog}: error: {e}"
+        print(message, file=sys.stderr)
+        raise UsageExit(message) from None
+
+
 def config_help(schema: type, doc: str | None = None) -> str:
     """``--help`` text: the script's docstring, the calling convention and every key with its default."""
     usage = "usage: --config FILE [--config FILE ...] key=value [key.sub=value ...]"

@@ -23,7 +23,7 @@ REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.analysis import AnalysisProtocol, analyze, plot_analysis  # noqa: E402
 from momo_rl.checkpoint import CheckpointError, load_representation  # noqa: E402
-from momo_rl.config import ConfigError, config_help, git_commit, parse_flags  # noqa: E402
+from momo_rl.config import flag_parser, git_commit, parse_command_line  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
 from momo_rl.evaluation.cli import parse_deltas  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
@@ -57,10 +57,7 @@ class AnalyzeConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`AnalyzeConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(AnalyzeConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of AnalyzeConfig keys")
+    p = flag_parser(AnalyzeConfig, __doc__)
     p.add_argument("--checkpoint", help="required: representation checkpoint (file or run directory)")
     p.add_argument("--dataset", help="required: dataset directory (its held-out split is analysed)")
     p.add_argument("--out", help="required: output directory for analysis.json and analysis.png")
@@ -77,17 +74,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv: Sequence[str] | None) -> AnalyzeConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`AnalyzeConfig`; an
-    unknown key or a bad value is a ``ConfigError``."""
-    flags = list(sys.argv[1:] if argv is None else argv)
-    return parse_flags(AnalyzeConfig, build_parser(), flags, lambda given: dict(vars(given)))
+    unknown key or a bad value is a one-line ``UsageExit`` (status 2)."""
+    return parse_command_line(AnalyzeConfig, build_parser(), argv, lambda given: dict(vars(given)), "analyze")
 
 
 def main(argv: list[str] | None = None) -> int:
-    try:
-        cfg = parse_args(argv)
-    except ConfigError as e:
-        print(f"error: {e}", file=sys.stderr)
-        return 2
+    cfg = parse_args(argv)
     torch.set_num_threads(cfg.threads)
     out = Path(cfg.out)
     if (out / "analysis.json").exists() and not cfg.overwrite:

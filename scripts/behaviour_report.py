@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from momo_rl.config import ConfigError, config_help, parse_flags
+from momo_rl.config import flag_parser, parse_command_line
 from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
 
 REPO = Path(__file__).resolve().parents[1]
@@ -183,10 +183,7 @@ def write_paper_table(maps: Sequence[str], cfg: BehaviourConfig) -> None:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`BehaviourConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(BehaviourConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of BehaviourConfig keys")
+    p = flag_parser(BehaviourConfig, __doc__)
     p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
     p.add_argument("--runs", help="default runs")
     p.add_argument("--out", help="default results/point")
@@ -207,11 +204,7 @@ def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> BehaviourConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`BehaviourConfig`."""
-    try:
-        return parse_flags(BehaviourConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
-                           flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"behaviour_report: error: {e}") from None
+    return parse_command_line(BehaviourConfig, build_parser(), argv, flag_values, "behaviour_report")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

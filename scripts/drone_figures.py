@@ -25,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from momo_rl.config import ConfigError, config_help, parse_flags
+from momo_rl.config import flag_parser, parse_command_line
 
 ROLLOUT_DELTAS = (0.0, 0.5, 1.0)
 
@@ -138,10 +138,7 @@ class FiguresConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`FiguresConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(FiguresConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of FiguresConfig keys")
+    p = flag_parser(FiguresConfig, __doc__)
     p.add_argument("--eval", help="required: an evaluate output folder holding plans.npz")
     p.add_argument("--out", help="default results/drone/figures")
     p.add_argument("--method", help="default momo")
@@ -161,11 +158,7 @@ def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> FiguresConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`FiguresConfig`."""
-    try:
-        return parse_flags(FiguresConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
-                           flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"drone_figures: error: {e}") from None
+    return parse_command_line(FiguresConfig, build_parser(), argv, flag_values, "drone_figures")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -24,7 +24,7 @@ import torch
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.checkpoint import load_checkpoint  # noqa: E402
-from momo_rl.config import ConfigError, config_help, from_dict, git_commit, parse_flags  # noqa: E402
+from momo_rl.config import flag_parser, from_dict, git_commit, parse_command_line  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 from policies.goal_env import evaluate_goal_reaching  # noqa: E402
 from policies.sac import TrackerConfig, load_tracker  # noqa: E402
@@ -57,10 +57,7 @@ class TrackersConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`TrackersConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(TrackersConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of TrackersConfig keys")
+    p = flag_parser(TrackersConfig, __doc__)
     p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
     p.add_argument("--checkpoints", help="folder of <map>/tracker.pt (default checkpoints/point)")
     p.add_argument("--episodes", type=int, help="random goals per map (default 2048)")
@@ -80,11 +77,7 @@ def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> TrackersConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`TrackersConfig`."""
-    try:
-        return parse_flags(TrackersConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
-                           flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"evaluate_trackers: error: {e}") from None
+    return parse_command_line(TrackersConfig, build_parser(), argv, flag_values, "evaluate_trackers")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from momo_rl.checkpoint import list_checkpoints
-from momo_rl.config import REPO_ROOT, ConfigError, config_help, parse_flags
+from momo_rl.config import REPO_ROOT, ConfigError, flag_parser, parse_command_line
 from momo_rl.evaluation.behaviour import write_env_report
 from momo_rl.runs import load_script
 
@@ -84,10 +84,7 @@ class DroneConfig(reproduce_point.ReproduceOptions):
 
 def drone_parser() -> argparse.ArgumentParser:
     """The Drone's flags: a thin layer over :class:`DroneConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(prog="reproduce.py --env drone", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(DroneConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p = flag_parser(DroneConfig, __doc__, prog="reproduce.py --env drone")
     reproduce_point.add_shared_arguments(p, DroneConfig(), "configs/repr/drone.yaml")
     p.add_argument("--figure-queries", type=int, help="queries in the 3-D figures (default 4)")
     p.add_argument("--no-figures", action="store_true", help="no 3-D figures")
@@ -106,12 +103,9 @@ def drone_flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def parse_drone(argv: Sequence[str]) -> DroneConfig:
     """The Drone's command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`DroneConfig`;
-    a bad key or value is a one-line ``SystemExit``."""
+    a bad key or value is a one-line ``UsageExit`` (status 2)."""
     p = drone_parser()
-    try:
-        cfg = parse_flags(DroneConfig, p, argv, drone_flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"reproduce: error: {e}") from None
+    cfg = parse_command_line(DroneConfig, p, argv, drone_flag_values, "reproduce")
     if cfg.collect_only is not None and not (Path(cfg.collect_only) / "metrics.json").is_file():
         p.error(f"--collect-only: {Path(cfg.collect_only) / 'metrics.json'} does not exist")
     return cfg

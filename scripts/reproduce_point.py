@@ -51,10 +51,10 @@ from momo_rl.config import (
     CONFIG_DIR,
     REPO_ROOT,
     ConfigError,
-    config_help,
+    flag_parser,
     git_commit,
     load_config,
-    parse_flags,
+    parse_command_line,
     to_dict,
 )
 from momo_rl.evaluation.report import (
@@ -136,9 +136,7 @@ def checked_choices(items: Sequence[str], allowed: Sequence[str], key: str) -> l
 
 def add_shared_arguments(p: argparse.ArgumentParser, defaults: ReproduceOptions, recipe: str) -> None:
     """The flags of :class:`ReproduceOptions` (``recipe``: the train_repr config they add to), each default
-    shown from ``defaults``; the parser must set ``argument_default=SUPPRESS``."""
-    p.add_argument("--config", action="append", metavar="FILE",
-                   help="a YAML file of config keys (see below); repeatable, later files win")
+    shown from ``defaults``; the parser is a ``momo_rl.config.flag_parser`` (it has ``--config``)."""
     p.add_argument("--methods", help=f"comma-separated, from {','.join(METHODS)} (default: all)")
     p.add_argument("--seeds", help="training seeds, comma-separated (e.g. 0,1,2; default 0)")
     p.add_argument("--data-dir", help=f"default {defaults.data_dir}")
@@ -176,9 +174,7 @@ def shared_flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`PointConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(PointConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
+    p = flag_parser(PointConfig, __doc__)
     p.add_argument("--maps", help=f"comma-separated, from {','.join(MAPS)} (default: all)")
     add_shared_arguments(p, PointConfig(), "configs/repr/<map>.yaml")
     p.add_argument("--dataset-size", choices=DATASET_SIZES,
@@ -198,13 +194,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def parse_args(argv: Sequence[str] | None = None) -> PointConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`PointConfig`; a bad
-    key or value is a one-line ``SystemExit``, missing shipped checkpoints an argparse error."""
+    key or value is a one-line ``UsageExit`` (status 2), missing shipped checkpoints an argparse error."""
     parser = build_parser()
-    try:
-        cfg = parse_flags(PointConfig, parser, list(sys.argv[1:] if argv is None else argv),
-                          shared_flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"reproduce_point: error: {e}") from None
+    cfg = parse_command_line(PointConfig, parser, argv, shared_flag_values, "reproduce_point")
     if cfg.from_checkpoints:
         for map_name in cfg.maps:
             for name in ("momo.pt", "tracker.pt"):

@@ -12,7 +12,6 @@ from (step, config, dataset hash, git commit). An existing shipped file is kept 
 from __future__ import annotations
 
 import argparse
-import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.checkpoint import export_checkpoint, latest_checkpoint, load_checkpoint  # noqa: E402
-from momo_rl.config import ConfigError, config_help, git_commit, parse_flags  # noqa: E402
+from momo_rl.config import flag_parser, git_commit, parse_command_line  # noqa: E402
 from momo_rl.io import atomic_write_bytes, atomic_write_json  # noqa: E402
 
 MAPS = ("four_obstacles", "contour", "apartment")
@@ -74,10 +73,7 @@ class ShipConfig:
 
 def build_parser() -> argparse.ArgumentParser:
     """The flags: a thin layer over :class:`ShipConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter,
-                                epilog=config_help(ShipConfig) + "\n\nexplicit flags win over --config "
-                                "files and key=value", argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of ShipConfig keys")
+    p = flag_parser(ShipConfig, __doc__)
     p.add_argument("--maps", help=f"comma-separated (default {','.join(MAPS)})")
     p.add_argument("--runs-dir", help="default runs/point")
     p.add_argument("--trackers-dir", help="default runs/tracker")
@@ -96,11 +92,7 @@ def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
 
 def parse_args(argv: Sequence[str] | None = None) -> ShipConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`ShipConfig`."""
-    try:
-        return parse_flags(ShipConfig, build_parser(), list(sys.argv[1:] if argv is None else argv),
-                           flag_values)
-    except ConfigError as e:
-        raise SystemExit(f"ship_checkpoints: error: {e}") from None
+    return parse_command_line(ShipConfig, build_parser(), argv, flag_values, "ship_checkpoints")
 
 
 def main(argv: Sequence[str] | None = None) -> int:

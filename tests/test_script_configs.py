@@ -85,3 +85,18 @@ def test_precedence_defaults_files_keys_flags(tmp_path):
 def test_bad_values_are_one_line_errors_naming_the_option(script, function, argv, named):
     message = _error(_parse(script, function), argv)
     assert named in message and "\n" not in message
+
+
+@pytest.mark.parametrize("script", sorted({case[0] for case in CASES}))
+def test_a_bad_key_exits_with_status_2_and_one_line(script: str) -> None:
+    import subprocess
+    import sys
+
+    from momo_rl.config import REPO_ROOT
+
+    args = ["--env", "drone"] if script.endswith("/reproduce.py") else []
+    done = subprocess.run([sys.executable, script, *args, "no_such_key=1"], cwd=REPO_ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 2, done.stderr
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "no_such_key" in lines[0] and "error" in lines[0]
