@@ -86,6 +86,8 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
     safe = routes[0]["safe_route_frac"] if routes[0] else None
     return {
         "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
+        "path_cvar_rho_ci": averaged["path_cvar"].get("spearman_rho_ci"),  # bootstrap over queries
+        "path_cvar_rho_seed_mean": _mean([s.get("path_cvar_rho") for s in m["seeds"]]),
         "path_delta_c": averaged["path_cvar"]["delta_c"],
         "path_r_norm": averaged["path_cvar"]["r_norm"],
         "waypoint_rho": averaged["waypoint_cost"]["spearman_rho"],
@@ -112,14 +114,31 @@ def behaviour_from_metrics(metrics: Mapping[str, Any], source: str = "metrics.js
         raise ValueError(f"{source}: a method entry lacks {e} (is it evaluate's metrics.json?)") from None
 
 
+def _mean(values: list[Any]) -> float | None:
+    """Mean of the values that are numbers (a constant curve has no ρ), None when there are none."""
+    numbers = [float(v) for v in values if isinstance(v, (int, float))]
+    return float(np.mean(numbers)) if numbers else None
+
+
 def _f(v: Any) -> str:
     return "—" if v is None else f"{v:.2f}"
+
+
+def _rho_cell(e: Mapping[str, Any]) -> str:
+    """ρ of the seed-averaged curve [its CI over queries]; with several seeds, each seed's ρ and the mean."""
+    ci = e.get("path_cvar_rho_ci")
+    cell = _f(e["path_cvar_rho"]) + (f" [{_f(ci[0])}, {_f(ci[1])}]" if ci and None not in ci else "")
+    if len(e["seeds"]) > 1:
+        cell += " · seeds " + " / ".join(_f(s["path_cvar_rho"]) for s in e["seeds"])
+        cell += f" (mean {_f(e.get('path_cvar_rho_seed_mean'))})"
+    return cell
 
 
 def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
     """Two markdown tables of ``{env: {method: row}}``: open loop (path risk, routes), closed loop."""
     lines = [
-        "| map | method | path-CVaR ρ | path ΔC | waypoint ρ | legs through obstacles | route change | "
+        "| map | method | path-CVaR ρ: seed-averaged [95 % CI over queries] · each seed (mean) | path ΔC | "
+        "waypoint ρ | legs through obstacles | route change | "
         "safe route Δ=0 / Δ=1 | seeds |",
         "|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
@@ -127,7 +146,7 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
         for name, e in methods.items():
             safe = e["safe_route_frac"] or {}
             lines.append(
-                f"| {map_name} | {name} | {_f(e['path_cvar_rho'])} | {_f(e['path_delta_c'])} | "
+                f"| {map_name} | {name} | {_rho_cell(e)} | {_f(e['path_delta_c'])} | "
                 f"{_f(e['waypoint_rho'])} | {_f(e['leg_collision_frac'])} | {_f(e['route_change_frac'])} | "
                 f"{_f(safe.get('0'))} / {_f(safe.get('1'))} | {len(e['seeds'])} |"
             )
