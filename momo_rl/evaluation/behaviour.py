@@ -82,8 +82,9 @@ def _seed_entry(s: Mapping[str, Any]) -> dict[str, Any]:
 def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
     """One method's row of behaviour.json from its metrics.json entry (``closed``: the file's closed loop)."""
     averaged = m["seed_averaged"]
-    routes = [s.get("routes") for s in m["seeds"]]
-    safe = routes[0]["safe_route_frac"] if routes[0] else None
+    routes = [s["routes"]["safe_route_frac"] for s in m["seeds"] if s.get("routes")]
+    # the share on the safe route per Δ, averaged over the training seeds like route_change_frac
+    safe = {d: float(np.mean([r[d] for r in routes])) for d in routes[0]} if routes else None
     return {
         "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
         "path_cvar_rho_ci": averaged["path_cvar"].get("spearman_rho_ci"),  # bootstrap over queries
