@@ -203,6 +203,19 @@ def flag_parser(schema: type, doc: str | None, prog: str | None = None) -> argpa
     return p
 
 
+def list_flags(*names: str) -> Callable[[argparse.Namespace], dict[str, Any]]:
+    """A ``flag_values`` for :func:`parse_flags`: the given flags as keys, those in ``names`` split at commas
+    (``--maps a,b`` -> ``maps: [a, b]``)."""
+    def values(flags: argparse.Namespace) -> dict[str, Any]:
+        given = dict(vars(flags))
+        for name in names:
+            if name in given:
+                given[name] = [x.strip() for x in given[name].split(",") if x.strip()]
+        return given
+
+    return values
+
+
 def parse_command_line(schema: type[T], parser: argparse.ArgumentParser, argv: Sequence[str] | None,
                        flag_values: Callable[[argparse.Namespace], Mapping[str, Any]], prog: str) -> T:
     """:func:`parse_flags` of ``argv`` (default ``sys.argv[1:]``) for a script: a bad key or value is printed

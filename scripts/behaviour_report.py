@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from momo_rl.config import flag_parser, parse_command_line
+from momo_rl.config import flag_parser, list_flags, parse_command_line
 from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
 
 REPO = Path(__file__).resolve().parents[1]
@@ -194,12 +194,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
-    """The :class:`BehaviourConfig` keys the given flags set."""
-    given = dict(vars(flags))
-    if "maps" in given:
-        given["maps"] = [m.strip() for m in given["maps"].split(",") if m.strip()]
-    return given
+flag_values = list_flags("maps")  # the flags as config keys, --maps a,b as a list
 
 
 def parse_args(argv: Sequence[str] | None = None) -> BehaviourConfig:

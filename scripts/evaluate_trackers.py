@@ -17,14 +17,13 @@ import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import torch
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 
 from momo_rl.checkpoint import load_checkpoint  # noqa: E402
-from momo_rl.config import flag_parser, from_dict, git_commit, parse_command_line  # noqa: E402
+from momo_rl.config import flag_parser, from_dict, git_commit, list_flags, parse_command_line  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 from policies.goal_env import evaluate_goal_reaching  # noqa: E402
 from policies.sac import TrackerConfig, load_tracker  # noqa: E402
@@ -67,12 +66,7 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def flag_values(flags: argparse.Namespace) -> dict[str, Any]:
-    """The :class:`TrackersConfig` keys the given flags set."""
-    given = dict(vars(flags))
-    if "maps" in given:
-        given["maps"] = given["maps"].split(",")
-    return given
+flag_values = list_flags("maps")  # the flags as config keys, --maps a,b as a list
 
 
 def parse_args(argv: Sequence[str] | None = None) -> TrackersConfig:

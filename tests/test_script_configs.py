@@ -95,8 +95,8 @@ def test_a_bad_key_exits_with_status_2_and_one_line(script: str) -> None:
     from momo_rl.config import REPO_ROOT
 
     args = ["--env", "drone"] if script.endswith("/reproduce.py") else []
-    done = subprocess.run([sys.executable, script, *args, "no_such_key=1"], cwd=REPO_ROOT, capture_output=True,
-                          text=True, timeout=120)
+    done = subprocess.run([sys.executable, script, *args, "no_such_key=1"], cwd=REPO_ROOT,
+                          capture_output=True, text=True, timeout=120)
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "no_such_key" in lines[0] and "error" in lines[0]
