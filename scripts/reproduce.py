@@ -38,7 +38,7 @@ from pathlib import Path
 from typing import Any
 
 from momo_rl.checkpoint import list_checkpoints
-from momo_rl.config import REPO_ROOT, ConfigError, flag_parser, parse_command_line
+from momo_rl.config import REPO_ROOT, flag_parser, parse_command_line
 from momo_rl.evaluation.behaviour import write_env_report
 from momo_rl.runs import load_script
 
@@ -254,11 +254,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    try:
-        sys.exit(main())
-    except subprocess.CalledProcessError as e:
-        print(f"reproduce: a step failed (exit status {e.returncode}): {shlex.join(e.cmd)}\n"
-              "finished steps are kept: rerun the same command to resume", file=sys.stderr)
-        sys.exit(e.returncode or 1)
-    except ConfigError as e:  # a bad --set / --repr-config, caught before anything runs
-        sys.exit(f"reproduce: {e}")
+    sys.exit(reproduce_point.run_steps(main, "reproduce"))

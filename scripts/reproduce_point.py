@@ -41,7 +41,7 @@ import shutil
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -482,12 +482,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     return reproduce_maps(cfg, pipe, argv)
 
 
-if __name__ == "__main__":
+def run_steps(main: Callable[[], int], prog: str) -> int:
+    """``main()``'s exit status; a failed step is one line naming its command (finished steps are kept), a
+    bad ``--set`` / ``--repr-config`` (caught before anything runs) one line with status 2."""
     try:
-        sys.exit(main())
+        return main()
     except subprocess.CalledProcessError as e:
-        print(f"reproduce_point: a step failed (exit status {e.returncode}): {shlex.join(e.cmd)}\n"
+        print(f"{prog}: a step failed (exit status {e.returncode}): {shlex.join(e.cmd)}\n"
               "finished steps are kept: rerun the same command to resume", file=sys.stderr)
-        sys.exit(e.returncode or 1)
-    except ConfigError as e:  # a bad --set / --repr-config, caught before anything runs
-        sys.exit(f"reproduce_point: {e}")
+        return e.returncode or 1
+    except ConfigError as e:
+        print(f"{prog}: {e}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(run_steps(main, "reproduce_point"))
