@@ -32,7 +32,7 @@ from momo_rl.envs.costs import segment_clearance
 from momo_rl.planning.refine import Demonstrations, RefineConfig, refine_plans
 
 __all__ = ["AsDecoded", "DeltaMatchedRepair", "ExecutionLayer", "GridDetour", "check_preference_agnostic",
-           "GeometryDetour", "make_layer", "pad_plans"]
+           "GeometryDetour", "LegDetour", "make_layer", "pad_plans"]
 
 
 class ExecutionLayer:
@@ -70,7 +70,40 @@ class AsDecoded(ExecutionLayer):
         return waypoints, torch.full((waypoints.shape[0],), waypoints.shape[1], dtype=torch.long)
 
 
-class GridDetour(ExecutionLayer):
+class LegDetour(ExecutionLayer):
+    """Base of the layers that keep a plan's waypoints and insert detour points into its blocked legs: a
+    subclass says which legs are blocked (``_blocked``) and how to go round (``_detour``), from the world's
+    geometry only."""
+
+    dtype = torch.float32  # the precision the layer's geometry works in
+
+    def _blocked(self, a: Tensor, b: Tensor) -> Tensor:
+        """[S, g], [S, g] -> [S] bool: the legs a→b that come too close to an obstacle."""
+        raise NotImplementedError
+
+    def _detour(self, a: Tensor, b: Tensor) -> Tensor:
+        """[g], [g] -> the points [k, g] (k may be 0) that take a blocked leg a→b round the obstacle."""
+        raise NotImplementedError
+
+    def apply(self, start, waypoints, goal, preference):
+        plans = torch.cat([start[:, None], waypoints, goal[:, None]], dim=1).to("cpu", self.dtype)
+        g = plans.shape[-1]
+        blocked = self._blocked(plans[:, :-1].reshape(-1, g), plans[:, 1:].reshape(-1, g))
+        blocked = blocked.reshape(len(plans), -1)
+        out = []
+        for plan, bad in zip(plans, blocked):
+            pieces = [plan[:1]]
+            for leg in range(len(plan) - 1):
+                if bad[leg]:
+                    pieces.append(self._detour(plan[leg], plan[leg + 1]))
+                pieces.append(plan[leg + 1 : leg + 2])
+            joined = torch.cat(pieces)
+            out.append(joined[1:-1] if len(joined) > 2 else plan[-1:])
+        padded, lengths = pad_plans(out)
+        return padded.to(waypoints.device, waypoints.dtype), lengths
+
+
+class GridDetour(LegDetour):
     """Blocked legs -> shortest grid path between their cells (module docstring). Preference-agnostic."""
 
     name = "grid_detour"
@@ -127,21 +160,8 @@ class GridDetour(ExecutionLayer):
                 self._memo[key] = self._pull(torch.cat([a[None], inner, b[None]]))[1:-1]
         return self._memo[key]
 
-    def apply(self, start, waypoints, goal, preference):
-        plans = torch.cat([start[:, None], waypoints, goal[:, None]], dim=1).float().cpu()
-        a, b = plans[:, :-1].reshape(-1, 2), plans[:, 1:].reshape(-1, 2)
-        blocked = (segment_clearance(a, b, self.grid_map) < self.clearance).reshape(len(plans), -1)
-        out = []
-        for plan, bad in zip(plans, blocked):
-            pieces = [plan[:1]]
-            for leg in range(len(plan) - 1):
-                if bad[leg]:
-                    pieces.append(self._detour(plan[leg], plan[leg + 1]))
-                pieces.append(plan[leg + 1 : leg + 2])
-            joined = torch.cat(pieces)
-            out.append(joined[1:-1] if len(joined) > 2 else plan[-1:])
-        padded, lengths = pad_plans(out)
-        return padded.to(waypoints.device, waypoints.dtype), lengths
+    def _blocked(self, a: Tensor, b: Tensor) -> Tensor:
+        return segment_clearance(a, b, self.grid_map) < self.clearance
 
 
 class DeltaMatchedRepair(ExecutionLayer):
@@ -188,11 +208,12 @@ def check_preference_agnostic(layer: ExecutionLayer, start: Tensor, waypoints: T
     return all(torch.equal(o[0], outs[0][0]) and torch.equal(o[1], outs[0][1]) for o in outs[1:])
 
 
-class GeometryDetour(ExecutionLayer):
+class GeometryDetour(LegDetour):
     """Blocked legs -> the environment's own detour round its obstacles (``EnvSpec.detour``), e.g. the
     Drone's tangent-and-arc path round the column. Uses the world's geometry only, never Δ."""
 
     name = "geometry_detour"
+    dtype = torch.float64
 
     def __init__(self, spec: Any, clearance: float = 0.1) -> None:
         if spec.detour is None:
@@ -201,21 +222,9 @@ class GeometryDetour(ExecutionLayer):
             raise ValueError(f"clearance must be >= 0 metres, got {clearance}")
         self.spec, self.clearance = spec, clearance
 
-    def _join(self, plan: Tensor, blocked: Tensor) -> Tensor:
-        """One plan (start, waypoints, goal) with the spec's detour points inserted in its blocked legs."""
-        pieces = [plan[:1]]
-        for leg in range(len(plan) - 1):
-            if blocked[leg]:
-                detour = np.asarray(self.spec.detour(plan[leg].numpy(), plan[leg + 1].numpy()))
-                pieces.append(torch.as_tensor(detour, dtype=plan.dtype).reshape(-1, plan.shape[-1]))
-            pieces.append(plan[leg + 1 : leg + 2])
-        return torch.cat(pieces)
+    def _blocked(self, a: Tensor, b: Tensor) -> Tensor:
+        return self.spec.segment_clearance(a, b) < self.clearance
 
-    def apply(self, start, waypoints, goal, preference):
-        plans = torch.cat([start[:, None], waypoints, goal[:, None]], dim=1).double().cpu()
-        g = plans.shape[-1]
-        a, b = plans[:, :-1].reshape(-1, g), plans[:, 1:].reshape(-1, g)
-        blocked = (self.spec.segment_clearance(a, b) < self.clearance).reshape(len(plans), -1)
-        out = [self._join(plan, bad) if bool(bad.any()) else plan for plan, bad in zip(plans, blocked)]
-        padded, lengths = pad_plans([joined[1:-1] for joined in out])
-        return padded.to(waypoints.device, waypoints.dtype), lengths
+    def _detour(self, a: Tensor, b: Tensor) -> Tensor:
+        points = np.asarray(self.spec.detour(a.numpy(), b.numpy()))
+        return torch.as_tensor(points, dtype=a.dtype).reshape(-1, a.shape[-1])
