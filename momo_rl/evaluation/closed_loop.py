@@ -36,7 +36,8 @@ from momo_rl.evaluation.routes import classify, route_summary
 from momo_rl.planning.execution import ExecutionLayer, make_layer
 from momo_rl.preference import check_delta
 
-__all__ = ["ClosedLoopConfig", "ClosedLoopInputs", "evaluate", "fixed_plan_rho", "summarize_closed_loop"]
+__all__ = ["ClosedLoopConfig", "ClosedLoopInputs", "evaluate", "fixed_plan_rho", "fixed_plans",
+           "headline_table", "summarize_closed_loop", "with_controls"]
 
 LAYERS = ("none", "grid_detour", "geometry_detour")  # each path runs those its world supports
 GRID_LAYERS = ("none", "grid_detour")
@@ -132,6 +133,30 @@ def fixed_plan_rho(summary: dict[str, Any], deltas: Sequence[float], tolerance: 
     return float(rank_correlation(np.asarray(deltas), curve))
 
 
+def fixed_plans(plans: np.ndarray, deltas: Sequence[float], control_delta: float) -> np.ndarray:
+    """Plans [Q, K, ...] -> each query's plan at the Δ nearest ``control_delta``, repeated at every Δ."""
+    j = int(np.argmin(np.abs(np.asarray(deltas) - control_delta)))
+    return np.repeat(plans[:, j : j + 1], plans.shape[1], axis=1)
+
+
+def headline_table(methods: dict[str, Any]) -> dict[str, Any]:
+    """{method: {tracker: {layer: row}}} -> the same nesting with only the HEADLINE numbers of each row."""
+    return {m: {t: {lname: {k: row.get(k) for k in HEADLINE} for lname, row in per_layer.items()}
+                for t, per_layer in per.items()} for m, per in methods.items()}
+
+
+def with_controls(main: dict[str, Any], fixed: dict[str, Any], deltas: Sequence[float],
+                  ivi_row: dict[str, Any] | None) -> dict[str, Any]:
+    """A closed-loop summary with its controls written beside it: the fixed-plan run's ρ (and curve) and
+    the ΔC of IvI's plans through the same tracker and layer (None until IvI's row exists)."""
+    main["control_fixed_plan_rho"] = fixed_plan_rho(fixed, deltas)
+    main["control_fixed_plan"] = {key: fixed[key] for key in ("spearman_delta_cvar", "min_success")}
+    main["control_fixed_plan"]["realized_cvar_by_delta"] = {
+        d: v["mean"] for d, v in fixed["realized_cvar"]["by_delta"].items()}
+    main["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
+    return main
+
+
 class _Runner:
     """Rolls plans out through a layer with one tracker; holds what every run shares."""
 
@@ -163,8 +188,7 @@ class _Runner:
 
     def fixed_plans(self, plans: np.ndarray) -> np.ndarray:
         """Each query's plan at the Δ nearest ``control_delta``, repeated at every Δ of the grid."""
-        j = int(np.argmin(np.abs(np.asarray(self.deltas) - self.cfg.control_delta)))
-        return np.repeat(plans[:, j : j + 1], plans.shape[1], axis=1)
+        return fixed_plans(plans, self.deltas, self.cfg.control_delta)
 
     def routes(self, tracker: Any, layer: ExecutionLayer, route_plans: np.ndarray) -> dict[str, Any]:
         """Executed routes of the route queries: per Δ the share on the safe / risky route."""
@@ -202,11 +226,7 @@ def _row(runner: _Runner, tracker: Any, layer: ExecutionLayer, result: Any, ivi_
     main = runner.summary(runner.execute(tracker, layer, q.start, result.plans, q.goal), len(q))
     fixed = runner.summary(runner.execute(tracker, layer, q.start, runner.fixed_plans(result.plans), q.goal),
                            len(q))
-    main["control_fixed_plan_rho"] = fixed_plan_rho(fixed, runner.deltas)
-    main["control_fixed_plan"] = {key: fixed[key] for key in ("spearman_delta_cvar", "min_success")}
-    main["control_fixed_plan"]["realized_cvar_by_delta"] = {
-        d: v["mean"] for d, v in fixed["realized_cvar"]["by_delta"].items()}
-    main["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
+    with_controls(main, fixed, runner.deltas, ivi_row)
     if result.route_plans is not None and runner.setup.routes is not None:
         main["routes"] = runner.routes(tracker, layer, result.route_plans)
     return main
@@ -256,8 +276,7 @@ def evaluate(inputs: ClosedLoopInputs, cfg: ClosedLoopConfig) -> dict[str, Any]:
     report["diagnostics"] = {"delta_matched_repair_as_layer": _diagnostic(runner, trackers["pd"],
                                                                           inputs.results)}
     report["wall_s"] = round(time.perf_counter() - tic, 1)
-    report["table"] = {m: {t: {lname: {k: row.get(k) for k in HEADLINE} for lname, row in per_layer.items()}
-                           for t, per_layer in per.items()} for m, per in report["methods"].items()}
+    report["table"] = headline_table(report["methods"])
     _plots(inputs, cfg, report)
     return report
 

@@ -27,15 +27,19 @@ import numpy as np
 import torch
 
 from momo_rl.data.cvar import cvar
-from momo_rl.evaluation.closed_loop import ClosedLoopConfig, fixed_plan_rho, summarize_closed_loop
+from momo_rl.evaluation.closed_loop import (
+    ClosedLoopConfig,
+    fixed_plans,
+    headline_table,
+    summarize_closed_loop,
+    with_controls,
+)
 from momo_rl.evaluation.rollouts import RolloutConfig, Rollouts
 from momo_rl.planning.execution import ExecutionLayer, make_layer
 
 __all__ = ["SPEC_ROLLOUTS", "evaluate_spec_closed_loop", "roll_out_drone", "rollout_function"]
 
 TRACKER = "geometric"  # the name the report gives the spec's reference tracker
-HEADLINE = ("spearman_delta_cvar", "min_success", "spearman_delta_steps", "spearman_delta_steps_censored",
-            "control_fixed_plan_rho", "control_ivi_delta_c")
 
 
 def _advance_stuck(tracker: Any, plans: list[np.ndarray], offset: np.ndarray, steps_on: np.ndarray,
@@ -146,24 +150,13 @@ def spec_layers(spec: Any, names: tuple[str, ...]) -> tuple[dict[str, ExecutionL
     return layers, skipped
 
 
-def _fixed_plans(plans: np.ndarray, deltas: list[float], control_delta: float) -> np.ndarray:
-    j = int(np.argmin(np.abs(np.asarray(deltas) - control_delta)))
-    return np.repeat(plans[:, j : j + 1], plans.shape[1], axis=1)
-
-
 def _layer_row(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer,
                ivi_row: dict[str, Any] | None) -> dict[str, Any]:
     """One method's plans through one layer, with the fixed-plan control and IvI's ΔC beside it."""
     deltas = list(setup.deltas)
     row = _execute(spec, setup, plans, cfg, layer)
-    fixed = _execute(spec, setup, _fixed_plans(plans, deltas, cfg.control_delta), cfg, layer)
-    row["control_fixed_plan_rho"] = fixed_plan_rho(fixed, deltas)
-    row["control_fixed_plan"] = {"spearman_delta_cvar": fixed["spearman_delta_cvar"],
-                                 "min_success": fixed["min_success"],
-                                 "realized_cvar_by_delta": {d: v["mean"] for d, v in
-                                                            fixed["realized_cvar"]["by_delta"].items()}}
-    row["control_ivi_delta_c"] = None if ivi_row is None else ivi_row["realized_cvar"]["delta_change"]
-    return row
+    fixed = _execute(spec, setup, fixed_plans(plans, deltas, cfg.control_delta), cfg, layer)
+    return with_controls(row, fixed, deltas, ivi_row)
 
 
 def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any]], cfg: ClosedLoopConfig
@@ -194,6 +187,5 @@ def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any
         "costs": "δ (the spec's cost) of the state reached at each step, up to arrival (or max_steps)",
     }
     report["wall_s"] = round(time.perf_counter() - tic, 1)
-    report["table"] = {m: {t: {lname: {k: row.get(k) for k in HEADLINE} for lname, row in per_layer.items()}
-                           for t, per_layer in per.items()} for m, per in report["methods"].items()}
+    report["table"] = headline_table(report["methods"])
     return report
