@@ -47,7 +47,7 @@ from momo_rl.config import (
     CONFIG_DIR,
     REPO_ROOT,
     ConfigError,
-    config_help,
+    flag_parser,
     git_commit,
     load_config,
     parse_flags,
@@ -416,11 +416,7 @@ def run_demo(out: str | Path = DEFAULT_OUT, recipe: str | DemoRecipe = "small", 
 
 def build_parser() -> argparse.ArgumentParser:
     """The demo's flags: a thin layer over :class:`DemoConfig` (only the flags given are set)."""
-    p = argparse.ArgumentParser(prog="python -m momo_rl.demo", description=__doc__,
-                                epilog=config_help(DemoConfig) + "\n\nexplicit flags win over --config files "
-                                "and key=value", formatter_class=argparse.RawDescriptionHelpFormatter,
-                                argument_default=argparse.SUPPRESS)
-    p.add_argument("--config", action="append", metavar="FILE", help="a YAML file of DemoConfig keys")
+    p = flag_parser(DemoConfig, __doc__, prog="python -m momo_rl.demo")
     p.add_argument("--out", help="output folder (default runs/demo)")
     p.add_argument("--retrain", action="store_true", help="train everything from scratch (small recipe)")
     p.add_argument("--overwrite", action="store_true", help="replace an earlier demo output folder")
