@@ -26,6 +26,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 
+from momo_rl.envs.base import MujocoState
 from momo_rl.envs.drone import (
     DRONE,
     PHYSICS_DT,
@@ -234,8 +235,12 @@ def collect_drone(config: DroneCollectConfig, seed: int = 0, workers: int = 1,
     return td, torch.as_tensor(risk_level, dtype=torch.int64), stats
 
 
-class DroneSimulator(DroneStepper):
+class DroneSimulator(DroneStepper, MujocoState):
     """K quadrotors as a batch simulator (``policies/goal_env.py``'s protocol): starts are positions."""
+
+    def set_state(self, state: np.ndarray) -> None:
+        super().set_state(state)
+        self.thrust = self.data.ctrl.reshape(self.num_agents, 4).copy()  # what the observation reports
 
     def reset(self, ids: np.ndarray, starts: np.ndarray) -> None:
         starts = np.asarray(starts, dtype=np.float64).reshape(len(ids), 3)

@@ -14,8 +14,9 @@ model from a 6-D action per vehicle (``momo_rl/envs/drone.py``: a setpoint offse
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import mujoco
 import numpy as np
@@ -30,7 +31,8 @@ from momo_rl.envs.drone import (
     vehicle_contacts,
 )
 
-__all__ = ["DroneStepper", "DroneWaypointFollower", "LeeController", "LeeGains", "quat_to_matrix"]
+__all__ = ["DroneStepper", "DroneWaypointFollower", "LeeController", "LeeGains", "PolicyWaypointFollower",
+           "quat_to_matrix"]
 
 
 @dataclass(frozen=True)
@@ -219,12 +221,20 @@ class DroneWaypointFollower:
             self.target[k] = w[0]
             self.last[k] = len(w) == 1
 
-    def __call__(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+    def advance(self, pos: np.ndarray) -> None:
+        """Move each vehicle within ``switch_radius`` of its waypoint on to the next one."""
         reached = ~self.last & (np.linalg.norm(pos - self.target, axis=-1) < self.switch_radius)
         for k in np.flatnonzero(reached):
             self.index[k] += 1
             self.target[k] = self._waypoints[k][self.index[k]]
             self.last[k] = self.index[k] == len(self._waypoints[k]) - 1
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        """[K, 18] observations -> [K, 6] actions (the rollout loop's entry point)."""
+        return self(observation[:, :3], observation[:, 3:6])
+
+    def __call__(self, pos: np.ndarray, vel: np.ndarray) -> np.ndarray:
+        self.advance(pos)
         to_target = self.target - pos
         dist = np.linalg.norm(to_target, axis=-1, keepdims=True)
         speed = self.speed * np.where(self.last[:, None], np.minimum(1.0, dist / self.slow_radius), 1.0)
@@ -233,3 +243,28 @@ class DroneWaypointFollower:
         offset = np.where(dist > speed * step, velocity * step, to_target)  # never past the target
         return np.clip(np.concatenate([offset / self.world.max_offset, velocity / self.world.max_speed], 1),
                        -1.0, 1.0)
+
+
+class PolicyWaypointFollower(DroneWaypointFollower):
+    """The same waypoint switching, but the actions come from a goal-conditioned policy (a SAC tracker):
+    its goal is the current waypoint, or a carrot ``lookahead`` metres towards it (0: the waypoint)."""
+
+    def __init__(self, n_agents: int, policy: Callable[[Any], Any], world: DroneWorld = DRONE,
+                 lookahead: float = 1.0, switch_radius: float = 0.15) -> None:
+        super().__init__(n_agents, world, switch_radius=switch_radius)
+        self.policy, self.lookahead = policy, float(lookahead)
+
+    def act(self, observation: np.ndarray) -> np.ndarray:
+        import torch
+        from tensordict import TensorDict
+
+        pos = observation[:, :3]
+        self.advance(pos)
+        goal = self.target
+        if self.lookahead > 0:
+            to_target = self.target - pos
+            dist = np.linalg.norm(to_target, axis=-1, keepdims=True)
+            goal = pos + to_target * np.minimum(1.0, self.lookahead / np.maximum(dist, 1e-9))
+        td = TensorDict({"observation": torch.as_tensor(observation, dtype=torch.float32),
+                         "goal": torch.as_tensor(goal, dtype=torch.float32)}, batch_size=[len(pos)])
+        return self.policy(td).get("action").detach().cpu().numpy().astype(np.float64)

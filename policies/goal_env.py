@@ -1,9 +1,12 @@
-"""Goal-reaching task: K agents stepped in lockstep as one batched TorchRL env, goals a few cells away.
+"""Goal-reaching task: K agents stepped in lockstep as one batched TorchRL env, goals a short leg away.
 
-Two layers, so the same task code serves the Point agent now and an Ant later:
+Two layers, so the same task code serves the Point agent, the Drone and an Ant later:
 
 - a *batch simulator* steps K agents at once and reports their observations and safety signals
-  (:class:`PointSimulator`: K point masses in one MuJoCo model, ``momo_rl.envs.point``);
+  (:class:`PointSimulator`: K point masses in one MuJoCo model, ``momo_rl.envs.point``; ``env.kind=drone``:
+  K quadrotors under their geometric controller, ``policies.drone_collect.DroneSimulator``), with a goal
+  sampler (:class:`GridGoalSampler`: a few grid moves on a Point map; ``policies.drone_goals``: a
+  column-free leg of ``min_distance``..``max_distance`` m for the Drone);
 - :class:`GoalReachingEnv` turns it into a TorchRL env with a goal per agent. The goal lives in the goal
   space, a configurable slice of the observation (``goal_index``, ``[0, 1]`` = the xy position), and is
   read from the input tensordict at every step, so a transform may move it (the closed-loop
@@ -31,6 +34,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
+from momo_rl.envs.base import MujocoState
 from momo_rl.envs.costs import obstacle_distance, risk_cost, segment_clearance
 from momo_rl.envs.maps import GridMap, load_map
 from momo_rl.envs.point import AGENT_RADIUS, agent_contacts, point_model
@@ -41,6 +45,7 @@ __all__ = [
     "BatchSimulator",
     "GoalEnvConfig",
     "GoalReachingEnv",
+    "GoalSampler",
     "GridGoalSampler",
     "PointSimulator",
     "evaluate_goal_reaching",
@@ -61,7 +66,15 @@ class BatchSimulator(Protocol):
     def safety(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]: ...  # cost, obstacle distance, contact [K]
 
 
-class PointSimulator:
+class GoalSampler(Protocol):
+    """Where episodes start and which goals they get (:class:`GridGoalSampler`, the Drone's sampler)."""
+
+    def starts(self, n: int, rng: np.random.Generator) -> np.ndarray: ...  # [n, goal_dim]
+    def goals(self, starts: np.ndarray, rng: np.random.Generator) -> np.ndarray: ...  # [n, goal_dim]
+    def strata(self, starts: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]: ...  # label -> [n] mask
+
+
+class PointSimulator(MujocoState):
     """K point masses in one MuJoCo model (they hit the walls, not each other): one ``mj_step`` per step."""
 
     def __init__(self, grid_map: GridMap, num_agents: int) -> None:
@@ -95,23 +108,6 @@ class PointSimulator:
         contact = agent_contacts(self.model, self.data, self.num_agents)
         return risk_cost(xy, self.grid_map), obstacle_distance(xy, self.grid_map), contact
 
-    def get_state(self) -> np.ndarray:
-        """MuJoCo's full integration state (time, qpos, qvel, act, ctrl, solver warm start ...): restoring
-        it with :meth:`set_state` makes the following steps bitwise those of the uninterrupted run."""
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.empty(mujoco.mj_stateSize(self.model, spec), dtype=np.float64)
-        mujoco.mj_getState(self.model, self.data, state, spec)
-        return state
-
-    def set_state(self, state: np.ndarray) -> None:
-        spec = mujoco.mjtState.mjSTATE_INTEGRATION
-        state = np.ascontiguousarray(state, dtype=np.float64)
-        if state.shape != (mujoco.mj_stateSize(self.model, spec),):
-            raise ValueError(f"simulator state has {state.size} values, this model needs "
-                             f"{mujoco.mj_stateSize(self.model, spec)} (another map or number of agents?)")
-        mujoco.mj_setState(self.model, self.data, state, spec)
-
-
 class GridGoalSampler:
     """Starts uniform over free space; goals ``min_cells``..``max_cells`` grid moves away, hence reachable.
 
@@ -135,6 +131,7 @@ class GridGoalSampler:
         self.half = max(grid_map.cell_size / 2 - AGENT_RADIUS, 0.0)
         self.hidden_fraction = float(hidden_fraction)
         self.hidden = self._hidden_candidates() if self.hidden_fraction > 0 else None
+        self.min_cells, self.max_cells = int(min_cells), int(max_cells)
 
     def _hidden_candidates(self) -> list[np.ndarray]:
         centers = self.grid_map.cell_centers()[self.cells[:, 0], self.cells[:, 1]]  # [F, 2]
@@ -161,6 +158,11 @@ class GridGoalSampler:
         ok = (src >= 0) & (dst >= 0)
         out[ok] = self.hops[src[ok], dst[ok]]
         return out
+
+    def strata(self, starts: np.ndarray, goals: np.ndarray) -> dict[str, np.ndarray]:
+        """Goals by grid moves from the start (``<m>_moves``, m = min_cells..max_cells)."""
+        moves = self.moves(starts, goals)
+        return {f"{m}_moves": moves == m for m in range(self.min_cells, self.max_cells + 1)}
 
     def starts(self, n: int, rng: np.random.Generator) -> np.ndarray:
         ok = np.flatnonzero([len(c) > 0 for c in self.candidates])
@@ -191,7 +193,7 @@ class GoalReachingEnv(EnvBase):
         goal_index: Sequence[int],
         success_radius: float,
         max_steps: int | None = None,
-        sampler: GridGoalSampler | None = None,
+        sampler: GoalSampler | None = None,
         chain_goals: bool = False,
         seed: int = 0,
         device: str | torch.device = "cpu",
@@ -361,19 +363,29 @@ def make_goal_env(
     ``grid_map`` replaces loading ``cfg.map`` (a map already in memory, e.g. the evaluated dataset's).
     """
     cfg.validate()
-    grid_map = grid_map if grid_map is not None else load_map(cfg.map)
-    sampler = (GridGoalSampler(grid_map, cfg.min_cells, cfg.max_cells, cfg.hidden_goal_fraction)
-               if sample_goals else None)
+    simulator, sampler = _simulator_and_sampler(cfg, num_envs, grid_map)
     return GoalReachingEnv(
-        PointSimulator(grid_map, num_envs),
+        simulator,
         goal_index=cfg.goal_index,
         success_radius=cfg.success_radius,
         max_steps=cfg.max_steps if sample_goals else None,
-        sampler=sampler,
+        sampler=sampler if sample_goals else None,
         chain_goals=cfg.chain_goals and sample_goals,
         seed=seed,
         device=device,
     )
+
+
+def _simulator_and_sampler(cfg: GoalEnvConfig, num_envs: int, grid_map: GridMap | None
+                           ) -> tuple[BatchSimulator, GoalSampler]:
+    if cfg.kind == "drone":  # imported here: the Point task never loads the quadrotor
+        from policies.drone_collect import DroneSimulator
+        from policies.drone_goals import DroneGoalSampler
+
+        return DroneSimulator(num_envs), DroneGoalSampler(cfg.min_distance, cfg.max_distance)
+    grid_map = grid_map if grid_map is not None else load_map(cfg.map)
+    sampler = GridGoalSampler(grid_map, cfg.min_cells, cfg.max_cells, cfg.hidden_goal_fraction)
+    return PointSimulator(grid_map, num_envs), sampler
 
 
 def evaluate_goal_reaching(
@@ -389,10 +401,11 @@ def evaluate_goal_reaching(
     All episodes run at once for ``cfg.max_steps`` steps, goals fixed (no chaining) and uniform over
     ``min_cells``..``max_cells`` (``hidden_goal_fraction`` is a training device, not scored). ``success``: the
     agent came within ``cfg.success_radius`` of its goal; ``steps``: mean first step it did so (failures
-    count ``max_steps``); ``final_distance``: mean distance to the goal at the end; ``success_<m>_moves``:
-    the success rate on the ``goals_<m>_moves`` goals m grid moves away (a plan's legs are 1–2 moves;
-    4–5 are detours round walls that only random goals ask for). Goals are uniform over the candidate
-    cells, not over distances: farther distances, having more cells, get more of them.
+    count ``max_steps``); ``final_distance``: mean distance to the goal at the end; ``success_<label>``:
+    the success rate on the ``goals_<label>`` goals of one of the sampler's strata. Point: ``<m>_moves``,
+    m grid moves away (a plan's legs are 1–2 moves; 4–5 are detours round walls that only random goals
+    ask for; goals are uniform over the candidate cells, so farther distances, having more cells, get
+    more of them). Drone: three bins of the goal's distance, e.g. ``0.2-0.5m``.
     """
     fixed = dataclasses.replace(cfg, chain_goals=False, hidden_goal_fraction=0.0)  # uniform goals
     env = make_goal_env(fixed, episodes, seed=seed, device=device)
@@ -410,10 +423,10 @@ def evaluate_goal_reaching(
         "final_distance": final_distance.mean().item(),
     }
     starts = rollout[:, 0].get("achieved_goal").cpu().numpy()  # the reset positions
-    moves = env.sampler.moves(starts, last.get("goal").cpu().numpy())
-    for m in range(fixed.min_cells, fixed.max_cells + 1):
-        chosen = torch.as_tensor(moves == m, device=success.device)
+    strata = env.sampler.strata(starts, last.get("goal").cpu().numpy())
+    for label, mask in strata.items():
+        chosen = torch.as_tensor(mask, device=success.device)
         if bool(chosen.any()):
-            result[f"success_{m}_moves"] = success[chosen].mean().item()
-            result[f"goals_{m}_moves"] = float(chosen.sum().item())
+            result[f"success_{label}"] = success[chosen].mean().item()
+            result[f"goals_{label}"] = float(chosen.sum().item())
     return result

@@ -207,12 +207,10 @@ def load_tracker(path: str | Path, env: GoalEnvConfig | str | None = None,
         raise CheckpointError(f"{ckpt.path} holds a {ckpt.kind!r} checkpoint, not a {TRACKER_KIND!r}")
     cfg = from_dict(TrackerConfig, ckpt.config)
     if env is not None:
-        want_kind, want_map = ("point", env) if isinstance(env, str) else (env.kind, env.map)
-        if (cfg.env.kind, cfg.env.map) != (want_kind, want_map):
-            raise CheckpointError(
-                f"{ckpt.path} is a tracker for env {cfg.env.kind}/{cfg.env.map}, "
-                f"but it is asked to act in {want_kind}/{want_map}"
-            )
+        want = f"point/{env}" if isinstance(env, str) else env.name
+        if cfg.env.name != want:
+            raise CheckpointError(f"{ckpt.path} is a tracker for env {cfg.env.name}, "
+                                  f"but it is asked to act in {want}")
     dims = ckpt.extra.get("dims")
     if dims is None or "actor" not in ckpt.state:
         raise CheckpointError(f"{ckpt.path} has no actor weights or env dimensions")

@@ -9,16 +9,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+GOAL_ENV_KINDS = ("point", "drone")
+
 
 @dataclass
 class GoalEnvConfig:
     """The goal-reaching task a tracker is trained on (and must match at evaluation)."""
 
-    kind: str = "point"  # which batch simulator: only "point" so far
-    map: str = "four_obstacles"  # configs/maps/<map>.yaml
+    kind: str = "point"  # which batch simulator: "point" (a Point map) or "drone" (the quadrotor)
+    map: str = "four_obstacles"  # point: configs/maps/<map>.yaml (the drone has one world)
     goal_index: list[int] = field(default_factory=lambda: [0, 1])  # observation dims that form the goal
-    min_cells: int = 1  # goal path distance from the start, in grid moves (8-connected BFS)
+    min_cells: int = 1  # point: goal path distance from the start, in grid moves (8-connected BFS)
     max_cells: int = 5
+    min_distance: float = 0.2  # drone: goal distance from the start (m), the leg clear of the column
+    max_distance: float = 1.2
     success_radius: float = 0.15  # metres
     max_steps: int = 100  # episode length (truncation)
     chain_goals: bool = True  # on success draw the next goal from where the agent is (moving starts)
@@ -26,9 +30,20 @@ class GoalEnvConfig:
     # cell's centre (the hard ones in a floor plan with doorways); 0 = uniform. Evaluation is uniform.
     hidden_goal_fraction: float = 0.0
 
+    @property
+    def name(self) -> str:
+        """The env a tracker is trained for and may act in: ``point/<map>`` or ``drone``."""
+        return f"point/{self.map}" if self.kind == "point" else self.kind
+
     def validate(self) -> None:
-        if self.kind != "point":
-            raise ValueError(f"env.kind must be 'point' (the only simulator so far), got {self.kind!r}")
+        if self.kind not in GOAL_ENV_KINDS:
+            raise ValueError(f"env.kind must be one of {', '.join(GOAL_ENV_KINDS)}, got {self.kind!r}")
+        if self.kind == "drone" and list(self.goal_index) != [0, 1, 2]:
+            raise ValueError(f"drone goals are positions: env.goal_index must be [0, 1, 2], "
+                             f"got {self.goal_index}")
+        if not 0 < self.min_distance <= self.max_distance:
+            raise ValueError(f"need 0 < min_distance <= max_distance, "
+                             f"got {self.min_distance}..{self.max_distance}")
         if not 1 <= self.min_cells <= self.max_cells:
             raise ValueError(f"need 1 <= min_cells <= max_cells, got {self.min_cells}..{self.max_cells}")
         if not self.success_radius > 0:

@@ -14,7 +14,11 @@ command printed before it runs:
    is skipped, a partial one resumed. IvI is always trained: it is the waypoint-SSE reference;
 3. one ``evaluate`` of every run (each method's seeds as repeated ``--checkpoints name=PATH``, IvI as
    ``--ivi``), open loop and ``--closed-loop --layers none,geometry_detour``, into ``<runs-dir>/drone/eval``
-   (not redone while ``<runs-dir>/drone/eval.json`` records the same command, checkpoints and commit);
+   (not redone while ``<runs-dir>/drone/eval.json`` records the same command, checkpoints and commit),
+   the closed loop flown by the geometric controller and by a SAC tracker
+   (``<trackers-dir>/drone/tracker.pt``),
+   trained first by ``train_tracker.py --config configs/tracker/drone.yaml`` when missing (``--no-tracker``:
+   the geometric controller only);
 4. under ``--results`` (default results/drone): ``summary.json`` (exactly ``{env: {method: {delta_c,
    spearman_rho, r_norm, sse_ratio}}}``), ``summary.md`` (beside the paper's Drone row), ``provenance.json``
    (commands, wall times, machine), ``behaviour.json`` / ``behaviour.md`` (the Point behaviour schema,
@@ -33,7 +37,7 @@ import subprocess
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -74,6 +78,9 @@ class DroneConfig(reproduce_point.ReproduceOptions):
     queries: int = 50
     figure_queries: int = 4  # queries in the 3-D figures
     figures: bool = True  # the 3-D figures (--no-figures: false)
+    tracker: bool = True  # also a SAC tracker (trained when missing) in the closed loop (--no-tracker: false)
+    trackers_dir: str = "runs/tracker"  # <trackers_dir>/drone/tracker.pt
+    tracker_set: list[str] = field(default_factory=list)  # extra train_tracker overrides
     collect_only: str | None = None  # only write the reports (and figures) from the finished evaluation here
 
     def validate(self) -> None:
@@ -88,6 +95,11 @@ def drone_parser() -> argparse.ArgumentParser:
     reproduce_point.add_shared_arguments(p, DroneConfig(), "configs/repr/drone.yaml")
     p.add_argument("--figure-queries", type=int, help="queries in the 3-D figures (default 4)")
     p.add_argument("--no-figures", action="store_true", help="no 3-D figures")
+    p.add_argument("--no-tracker", action="store_true",
+                   help="no SAC tracker: the closed loop flies the geometric controller only")
+    p.add_argument("--trackers-dir", help="<dir>/drone/tracker.pt (default runs/tracker)")
+    p.add_argument("--tracker-set", nargs="+", action="extend", metavar="KEY=VALUE",
+                   help="extra train_tracker overrides (e.g. steps=10000)")
     p.add_argument("--collect-only", metavar="DIR",
                    help="only write the reports (and figures) from the finished evaluation in DIR")
     return p
@@ -96,8 +108,9 @@ def drone_parser() -> argparse.ArgumentParser:
 def drone_flag_values(flags: argparse.Namespace) -> dict[str, Any]:
     """The :class:`DroneConfig` keys the given flags set."""
     given = reproduce_point.shared_flag_values(flags)
-    if given.pop("no_figures", False):
-        given["figures"] = False
+    for flag in ("figures", "tracker"):
+        if given.pop(f"no_{flag}", False):
+            given[flag] = False
     return given
 
 
@@ -118,10 +131,15 @@ def hand_over_point(rest: Sequence[str]) -> int:
     return subprocess.run(argv).returncode
 
 
+def tracker_path(cfg: DroneConfig) -> Path:
+    return Path(cfg.trackers_dir) / ENV / "tracker.pt"
+
+
 def point_pipeline(cfg: DroneConfig) -> Any:
     """reproduce_point's Pipeline (run or print a command, resume, timings), set up for the Drone: its
-    evaluation adds the closed loop."""
-    eval_args = shlex.join([*CLOSED_LOOP, *shlex.split(cfg.eval_args)])
+    evaluation adds the closed loop, with the SAC tracker unless ``--no-tracker``."""
+    sac = ["--tracker", f"sac={tracker_path(cfg)}"] if cfg.tracker else []
+    eval_args = shlex.join([*CLOSED_LOOP, *sac, *shlex.split(cfg.eval_args)])
     return reproduce_point.Pipeline(dataclasses.replace(cfg, eval_args=eval_args))
 
 
@@ -211,6 +229,8 @@ def reproduce_drone(cfg: DroneConfig, argv: Sequence[str] | None) -> int:
     dataset = pipe.dataset(ENV)
     methods = list(dict.fromkeys([*cfg.methods, REFERENCE]))  # IvI: the SSE reference
     runs = {m: [train(pipe, m, s, dataset) for s in cfg.seeds] for m in methods}
+    if cfg.tracker:
+        pipe.tracker(ENV, cfg.trackers_dir, cfg.tracker_set, recipe="drone")
     eval_dir = pipe.evaluate(ENV, dataset, runs)
     results = Path(cfg.results)
     figure_facts = figures(eval_dir, results, cfg)

@@ -277,11 +277,13 @@ class Pipeline:
             argv += ["--config", _rel(f)]
         argv += overrides
         if (run_dir / "config.json").exists():
-            # obs_dim is filled in from the dataset by train_repr; the rest must be what we ask for now.
+            # train_repr fills obs_dim (and an empty repr_index) in from the dataset; the rest must be what
+            # we ask for now.
             stored = flatten_config(json.loads((run_dir / "config.json").read_text()))
             wanted = flatten_config(to_dict(cfg))
+            filled = {"model.obs_dim"} | ({"model.repr_index"} if not cfg.model.repr_index else set())
             differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k)
-                            and k.split(".")[0] not in train_repr.RESUMABLE_KEYS and k != "model.obs_dim")
+                            and k.split(".")[0] not in train_repr.RESUMABLE_KEYS and k not in filled)
             if differ:
                 raise SystemExit(f"{run_dir} was trained with another config ({', '.join(differ)}): move it "
                                  f"away or pass another --runs-dir")
@@ -328,11 +330,14 @@ class Pipeline:
 
 
     # -- 4. closed loop (beyond the paper) -------------------------------------------------------------
-    def tracker(self, map_name: str, trackers_dir: str, overrides: Sequence[str]) -> Path:
-        """``<trackers_dir>/<map>/tracker.pt``, trained (with train_tracker ``overrides``) when missing."""
+    def tracker(self, map_name: str, trackers_dir: str, overrides: Sequence[str], recipe: str = "point"
+                ) -> Path:
+        """``<trackers_dir>/<map>/tracker.pt``, trained (with train_tracker ``overrides``) when missing, by
+        ``configs/tracker/<recipe>.yaml`` (the Point recipe gets ``env.map=<map>``)."""
         out = Path(trackers_dir) / map_name
+        env_keys = [f"env.map={map_name}"] if recipe == "point" else []
         argv = [sys.executable, _rel(REPO_ROOT / "train_tracker.py"), "--config",
-                _rel(CONFIG_DIR / "tracker" / "point.yaml"), f"env.map={map_name}", "seed=0", f"out={out}",
+                _rel(CONFIG_DIR / "tracker" / f"{recipe}.yaml"), *env_keys, "seed=0", f"out={out}",
                 *overrides]
         if (out / "tracker.pt").exists():
             self.command(argv, f"{map_name}/tracker", "tracker trained")

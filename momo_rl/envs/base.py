@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-__all__ = ["EnvSpec", "get", "lazy", "point_spec", "register", "registered", "spec_for_map",
+__all__ = ["EnvSpec", "MujocoState", "get", "lazy", "point_spec", "register", "registered", "spec_for_map",
            "spec_of_dataset"]
 
 
@@ -43,6 +43,33 @@ def lazy(target: str) -> Callable[..., Any]:
     call.__name__ = attr
     call.__qualname__ = target
     return call
+
+
+class MujocoState:
+    """Save and restore a simulator's MuJoCo state (``self.model`` / ``self.data``) for exact resumes."""
+
+    model: Any  # mujoco.MjModel
+    data: Any  # mujoco.MjData
+
+    def get_state(self) -> np.ndarray:
+        """MuJoCo's full integration state (time, qpos, qvel, act, ctrl, solver warm start ...): restoring
+        it with :meth:`set_state` makes the following steps bitwise those of the uninterrupted run."""
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.empty(mujoco.mj_stateSize(self.model, spec), dtype=np.float64)
+        mujoco.mj_getState(self.model, self.data, state, spec)
+        return state
+
+    def set_state(self, state: np.ndarray) -> None:
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        state = np.ascontiguousarray(state, dtype=np.float64)
+        if state.shape != (mujoco.mj_stateSize(self.model, spec),):
+            raise ValueError(f"simulator state has {state.size} values, this model needs "
+                             f"{mujoco.mj_stateSize(self.model, spec)} (another env or number of agents?)")
+        mujoco.mj_setState(self.model, self.data, state, spec)
 
 
 @dataclass(frozen=True)

@@ -62,6 +62,7 @@ class ClosedLoopConfig:
             if name not in LAYERS:
                 raise ValueError(f"unknown execution layer {name!r}: choose from {', '.join(LAYERS)}")
         check_delta(self.control_delta, "control_delta")
+        tracker_paths(self.trackers, ("pd",))  # a name given twice
 
 
 @dataclass
@@ -209,11 +210,22 @@ class _Runner:
         return out
 
 
+def tracker_paths(items: Sequence[str], taken: Sequence[str]) -> dict[str, str]:
+    """``--tracker [NAME=]PATH`` items -> {name: path}: an unnamed one is "sac" (its path once "sac" is
+    taken); a name in ``taken`` (the built-in trackers) or given twice is refused."""
+    paths: dict[str, str] = {}
+    for item in items:
+        name, path = item.split("=", 1) if "=" in item else ("sac" if "sac" not in paths else item, item)
+        if name in paths or name in taken:
+            raise ValueError(f"tracker name {name!r} is used twice (built in: {', '.join(taken)})")
+        paths[name] = path
+    return paths
+
+
 def _trackers(cfg: ClosedLoopConfig, env_cfg: Any, device: Any) -> tuple[dict[str, Any], dict[str, str]]:
     trackers: dict[str, Any] = {"pd": make_tracker("pd", env_cfg)}
     sources = {"pd": "policies/pd.py PD controller, no noise"}
-    for item in cfg.trackers:
-        name, path = item.split("=", 1) if "=" in item else ("sac" if "sac" not in trackers else item, item)
+    for name, path in tracker_paths(cfg.trackers, ("pd",)).items():
         sources[name] = path
         trackers[name] = make_tracker(path, env_cfg, device=device)  # CheckpointError: the caller's
     return trackers, sources

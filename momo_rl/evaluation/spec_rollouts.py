@@ -1,19 +1,24 @@
-"""Closed loop for environments that are not Point maps: the spec's simulator and reference tracker.
+"""Closed loop for environments that are not Point maps: the spec's simulator, its reference tracker
+and any SAC tracker trained on it.
 
 :func:`rollout_function` dispatches on the spec: the Drone's plans are flown by its geometric (Lee SE(3))
 controller through :class:`~policies.drone_control.DroneWaypointFollower` (``spec.make_tracker``) in the
 spec's batched MuJoCo simulator (``spec.make_simulator``), every rollout of a batch in one model. The
 follower gets each plan's waypoints then the goal; it moves on to the next waypoint inside
 ``switch_radius`` or after ``waypoint_steps`` steps on one; a rollout succeeds once it is heading for the
-goal and within ``goal_radius`` of it. Per step the δ of the state reached (the spec's cost, what the
-dataset labels are made of) and contact with the column or the floor are recorded; the result is the
-Point closed loop's :class:`~momo_rl.evaluation.rollouts.Rollouts` (realised CVaR_α, success, steps).
+goal and within ``goal_radius`` of it. A SAC tracker (``train_tracker.py`` with ``env.kind=drone``)
+replaces only the follower's commands (:class:`~policies.drone_control.PolicyWaypointFollower`: the same
+switching, its goal a carrot at most ``lookahead`` m towards the waypoint). Per step the δ of the state
+reached (the spec's cost, what the dataset labels are made of) and contact with the column or the floor
+are recorded; the result is the Point closed loop's :class:`~momo_rl.evaluation.rollouts.Rollouts`
+(realised CVaR_α, success, steps).
 
-:func:`evaluate_spec_closed_loop` runs each chosen method's plans as decoded (no execution layer: the
-grid-map layers need an occupancy grid) and through ``geometry_detour`` when the spec offers a detour
-(the Drone: tangents and an arc round the column; ``momo_rl.planning.execution.GeometryDetour``), each with
-the same controls as the Point closed loop: the fixed plan
-(each query's Δ = 0.5 plan executed at every Δ; ``fixed_plan_rho``) and IvI's ΔC of realised CVaR.
+:func:`evaluate_spec_closed_loop` runs each chosen method's plans, with each tracker, as decoded (no
+execution layer: the grid-map layers need an occupancy grid) and through ``geometry_detour`` when the spec
+offers a detour (the Drone: tangents and an arc round the column;
+``momo_rl.planning.execution.GeometryDetour``), each with the same controls as the Point closed loop: the
+fixed plan (each query's Δ = 0.5 plan executed at every Δ; ``fixed_plan_rho``) and IvI's ΔC of realised
+CVaR.
 """
 
 from __future__ import annotations
@@ -32,12 +37,14 @@ from momo_rl.evaluation.closed_loop import (
     fixed_plans,
     headline_table,
     summarize_closed_loop,
+    tracker_paths,
     with_controls,
 )
 from momo_rl.evaluation.rollouts import RolloutConfig, Rollouts
 from momo_rl.planning.execution import ExecutionLayer, make_layer
 
-__all__ = ["SPEC_ROLLOUTS", "evaluate_spec_closed_loop", "roll_out_drone", "rollout_function"]
+__all__ = ["SPEC_ROLLOUTS", "evaluate_spec_closed_loop", "load_spec_trackers", "roll_out_drone",
+           "rollout_function"]
 
 TRACKER = "geometric"  # the name the report gives the spec's reference tracker
 
@@ -52,8 +59,12 @@ def _advance_stuck(tracker: Any, plans: list[np.ndarray], offset: np.ndarray, st
 
 
 def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: np.ndarray,
-                   cfg: RolloutConfig | None = None) -> Rollouts:
-    """B Drone rollouts at once: ``starts`` [B, 3], ``waypoints`` [B, n, 3], ``goals`` [B, 3] (positions)."""
+                   cfg: RolloutConfig | None = None, policy: Any = None) -> Rollouts:
+    """B Drone rollouts at once: ``starts`` [B, 3], ``waypoints`` [B, n, 3], ``goals`` [B, 3] (positions).
+
+    ``policy`` (a goal-conditioned TensorDict module, e.g. a SAC tracker) replaces the geometric
+    follower's commands; the waypoint switching and the carrot (``cfg.lookahead``) are the same.
+    """
     cfg = cfg or RolloutConfig()
     cfg.validate()
     starts, goals = np.asarray(starts, dtype=np.float64), np.asarray(goals, dtype=np.float64)
@@ -61,7 +72,13 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
     b, t_max = len(starts), cfg.max_steps
     if b == 0:
         raise ValueError("no rollouts: starts is empty")
-    sim, tracker = spec.make_simulator(b), spec.make_tracker(b)
+    sim = spec.make_simulator(b)
+    if policy is None:
+        tracker = spec.make_tracker(b)
+    else:
+        from policies.drone_control import PolicyWaypointFollower
+
+        tracker = PolicyWaypointFollower(b, policy, spec.world, lookahead=cfg.lookahead)
     tracker.switch_radius = cfg.switch_radius
     plans = [np.concatenate([w, g[None]]) for w, g in zip(waypoints, goals)]
     sim.reset(np.arange(b), starts)
@@ -77,7 +94,7 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
     t = 0
     for t in range(t_max):
         before = offset + tracker.index
-        sim.step(tracker(obs[:, :3], obs[:, 3:6]))
+        sim.step(tracker.act(obs))
         obs = sim.observation().astype(np.float64)
         positions[:, t + 1] = obs[:, :3]
         costs[:, t], _, contact[:, t] = sim.safety()
@@ -119,8 +136,8 @@ def rollout_function(spec: Any) -> Callable[..., Rollouts]:
                          f"(known: {', '.join(sorted(SPEC_ROLLOUTS))})") from None
 
 
-def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer
-             ) -> dict[str, Any]:
+def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer,
+             policy: Any = None) -> dict[str, Any]:
     """Plans [Q, K, n, obs_dim] of the setup's queries at its K Δ, through ``layer``, flown and summarised
     per Δ."""
     idx = list(setup.plan_index)
@@ -130,7 +147,7 @@ def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, la
     preference = torch.as_tensor(np.tile(np.asarray(setup.deltas, dtype=np.float64), q))
     decoded = torch.as_tensor(plans[..., idx].reshape(q * k, plans.shape[2], -1))
     waypoints, _ = layer(torch.as_tensor(start), decoded, torch.as_tensor(goal), preference)
-    r = rollout_function(spec)(spec, start, waypoints.double().numpy(), goal, cfg.rollout)
+    r = rollout_function(spec)(spec, start, waypoints.double().numpy(), goal, cfg.rollout, policy=policy)
     s = summarize_closed_loop(r, q, list(setup.deltas), n_boot=cfg.bootstrap, seed=cfg.seed)
     s["wall_s"] = round(r.wall_s, 2)
     return s
@@ -151,38 +168,56 @@ def spec_layers(spec: Any, names: tuple[str, ...]) -> tuple[dict[str, ExecutionL
 
 
 def _layer_row(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, layer: ExecutionLayer,
-               ivi_row: dict[str, Any] | None) -> dict[str, Any]:
+               ivi_row: dict[str, Any] | None, policy: Any = None) -> dict[str, Any]:
     """One method's plans through one layer, with the fixed-plan control and IvI's ΔC beside it."""
     deltas = list(setup.deltas)
-    row = _execute(spec, setup, plans, cfg, layer)
-    fixed = _execute(spec, setup, fixed_plans(plans, deltas, cfg.control_delta), cfg, layer)
+    row = _execute(spec, setup, plans, cfg, layer, policy)
+    fixed = _execute(spec, setup, fixed_plans(plans, deltas, cfg.control_delta), cfg, layer, policy)
     return with_controls(row, fixed, deltas, ivi_row)
 
 
-def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any]], cfg: ClosedLoopConfig
+def load_spec_trackers(spec: Any, items: list[str], device: Any = "cpu"
+                       ) -> tuple[dict[str, Any], dict[str, str]]:
+    """The spec's reference tracker (``None``: its own follower) and the SAC trackers of ``--tracker
+    [NAME=]PATH`` items, refused (``CheckpointError``) unless trained on this env; and their sources."""
+    from policies.goal_env import GoalEnvConfig
+    from policies.sac import load_tracker
+
+    trackers: dict[str, Any] = {TRACKER: None}
+    sources = {TRACKER: "the spec's reference tracker (Drone: Lee SE(3) controller + waypoint follower)"}
+    env = GoalEnvConfig(kind=spec.name, goal_index=list(spec.plan_index))
+    for name, path in tracker_paths(items, (TRACKER,)).items():
+        trackers[name] = load_tracker(path, env, device=device)
+        sources[name] = (f"{path} (SAC, {trackers[name].trained_frames} frames; its actions go through "
+                         "the vehicle's onboard controller)")
+    return trackers, sources
+
+
+def evaluate_spec_closed_loop(spec: Any, setup: Any, results: dict[str, list[Any]], cfg: ClosedLoopConfig,
+                              trackers: tuple[dict[str, Any], dict[str, str]] | None = None
                               ) -> dict[str, Any]:
-    """Each chosen method's plans (first training seed) flown by the spec's tracker, with the controls;
-    the report has the Point closed loop's shape (methods → tracker → layer "none" → row, and a table)."""
+    """Each chosen method's plans (first training seed) flown by each tracker (the spec's reference one,
+    then ``trackers`` from :func:`load_spec_trackers`) through each layer, with the controls; the report
+    has the Point closed loop's shape (methods → tracker → layer → row, and a table)."""
     cfg.validate()
-    deltas = list(setup.deltas)
+    policies, sources = trackers if trackers is not None else load_spec_trackers(spec, cfg.trackers)
     methods = [m for m in cfg.methods if m in results]
     report: dict[str, Any] = {"methods": {}}
     tic = time.perf_counter()
     layers, skipped = spec_layers(spec, tuple(cfg.layers))
-    for lname, layer in layers.items():
-        ivi_row = None
-        for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control
-            row = _layer_row(spec, setup, results[method][0].plans, cfg, layer, ivi_row)
-            if method == "ivi":
-                ivi_row = row
-                row["control_ivi_delta_c"] = row["realized_cvar"]["delta_change"]
-            report["methods"].setdefault(method, {}).setdefault(TRACKER, {})[lname] = row
+    for tname, policy in policies.items():
+        for lname, layer in layers.items():
+            ivi_row = None
+            for method in sorted(methods, key=lambda m: m != "ivi"):  # IvI first: its row is a control
+                row = _layer_row(spec, setup, results[method][0].plans, cfg, layer, ivi_row, policy)
+                if method == "ivi":
+                    ivi_row = row
+                    row["control_ivi_delta_c"] = row["realized_cvar"]["delta_change"]
+                report["methods"].setdefault(method, {}).setdefault(tname, {})[lname] = row
     report["protocol"] = {
-        **dataclasses.asdict(cfg.rollout), "env": spec.name, "queries": len(setup.queries), "deltas": deltas,
-        "trackers": {TRACKER: "the spec's reference tracker (Drone: Lee SE(3) controller + waypoint "
-                              "follower)"},
-        "layers": list(layers), "methods": methods,
-        "skipped": {**skipped, "sac": "no SAC tracker for this env here"},
+        **dataclasses.asdict(cfg.rollout), "env": spec.name, "queries": len(setup.queries),
+        "deltas": list(setup.deltas),
+        "trackers": sources, "layers": list(layers), "methods": methods, "skipped": skipped,
         "controls": f"fixed plan: each query's Δ = {cfg.control_delta} plan at every Δ; ivi: IvI's plans",
         "costs": "δ (the spec's cost) of the state reached at each step, up to arrival (or max_steps)",
     }
