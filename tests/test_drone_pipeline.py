@@ -97,3 +97,29 @@ def test_the_drone_rollout_flies_hand_made_plans() -> None:
     assert r.positions.shape[-1] == 3 and int(r.steps.max()) <= 200
     with pytest.raises(ValueError, match="no closed-loop rollout"):
         rollout_function(envs.get("four_obstacles"))
+
+
+def _tiny_tracker(recipe: str, out: Path) -> Path:
+    _script("train_tracker.py").main([
+        "--config", str(ROOT / "configs" / "tracker" / f"{recipe}.yaml"), "steps=240", "num_envs=8",
+        "frames_per_batch=240", "init_random_frames=240", "sac.hidden=16", "eval_every=240",
+        "eval_episodes=8", "threads=1", "progress=false", f"out={out}"])
+    return out
+
+
+def test_evaluate_flies_the_drone_plans_with_a_sac_tracker_too(trained: tuple[Path, Path], tmp_path: Path
+                                                               ) -> None:
+    data, run = trained
+    tracker = _tiny_tracker("drone", tmp_path / "tracker")
+    base = ["--checkpoint", str(run), "--dataset", str(data), "--delta", "0,1", "--queries", "2",
+            "--bootstrap", "20", "--plot-queries", "0", "--threads", "1", "--closed-loop", "--layers", "none",
+            "--max-steps", "150"]
+    assert cli.main([*base, "--tracker", f"sac={tracker}", "--out", str(tmp_path / "eval")]) == 0
+    closed = json.loads((tmp_path / "eval" / "metrics.json").read_text())["closed_loop"]
+    assert set(closed["protocol"]["trackers"]) == {"geometric", "sac"}
+    row = closed["table"]["momo"]["sac"]["none"]
+    assert row["control_fixed_plan_rho"] == 0.0 and 0.0 <= row["min_success"] <= 1.0
+    # a Point tracker is refused before any work
+    point = _tiny_tracker("point", tmp_path / "point_tracker")
+    assert cli.main([*base, "--tracker", str(point), "--out", str(tmp_path / "y")]) == 2
+    assert not (tmp_path / "y").exists()

@@ -14,7 +14,8 @@ from momo_rl.evaluation.config import EvaluateConfig, EvaluationError
 
 FLAGS = ("--checkpoints momo=runs/a momo=runs/b --checkpoint runs/c.pt --ivi runs/ivi --dataset data/x "
          "--map four_obstacles --delta 0,0.5,1 --queries 30 --seed 2 --waypoints 8 --knn 3 --bootstrap 50 "
-         "--max-support 500 --plot-queries 0 --routes none --device cpu --threads 1 --no-verify --out o "
+         "--decode viterbi --viterbi-weight 0.5 --max-support 500 --plot-queries 0 --routes none "
+         "--device cpu --threads 1 --no-verify --out o "
          "--overwrite --closed-loop --tracker sac=runs/t --layers none --closed-loop-methods momo,ivi "
          "--switch-radius 0.2 --waypoint-steps 40 --goal-radius 0.1 --max-steps 150 --lookahead 0.3")
 
@@ -29,6 +30,8 @@ queries: 30
 seed: 2
 waypoints: 8
 knn: 3
+decode: viterbi
+viterbi_weight: 0.5
 bootstrap: 50
 max_support: 500
 routes: none
@@ -104,6 +107,9 @@ def test_an_unknown_key_is_a_one_line_error_naming_it(tmp_path, capsys, argv, ke
     (["--max-support", "0"], "max_support=0"),
     (["--plot-queries", "-1"], "plot_queries=-1"),
     (["--checkpoints", "momo:x"], "checkpoints=[momo:x]"),
+    (["--decode", "beam"], "decode=beam"),
+    (["--viterbi-weight", "-1"], "viterbi_weight=-1"),
+    (["--viterbi-weight", "nan"], "viterbi_weight=nan"),
 ])
 def test_a_bad_value_is_the_flags_error(tmp_path, capsys, flag, key) -> None:
     base = ["--checkpoint", "a", "--dataset", "d", "--out", str(tmp_path / "o")]

@@ -173,3 +173,19 @@ def test_planner_rejects_an_unknown_decode():
     rep, support, support_delta, *_ = _planner_setup("ivi")
     with pytest.raises(ValueError, match="viterbi"):
         MoMoPlanner(rep, support, support_delta, decode="beam")
+
+
+def test_planner_viterbi_weight_moves_decoding_towards_nearest_neighbour():
+    from momo_rl.planning import MoMoPlanner
+
+    rep, support, support_delta, start, goal, pref = _planner_setup("momo")
+    exact = MoMoPlanner(rep, support, support_delta, n_waypoints=6)
+    free = MoMoPlanner(rep, support, support_delta, n_waypoints=6, decode="viterbi", knn=8)
+    pulled = MoMoPlanner(rep, support, support_delta, n_waypoints=6, decode="viterbi", knn=8,
+                         viterbi_weight=1e6)
+    nearest = exact.plan(start, goal, pref)[0]
+    assert not torch.equal(free.plan(start, goal, pref)[0], nearest)  # the chain term changes choices
+    assert torch.equal(pulled.plan(start, goal, pref)[0], nearest)  # an overwhelming pull: nearest again
+    for bad in (-1.0, float("nan"), "1"):
+        with pytest.raises(ValueError, match="viterbi_weight"):
+            MoMoPlanner(rep, support, support_delta, decode="viterbi", viterbi_weight=bad)

@@ -83,7 +83,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queries", type=int, help="number of start-goal queries (default 100)")
     p.add_argument("--seed", type=int, help="seed of the query set and the bootstrap (default 0)")
     p.add_argument("--waypoints", type=int, help="waypoints per plan (default 12, as the paper)")
-    p.add_argument("--knn", type=int, help="decode each waypoint to the mean of its k nearest (default 1)")
+    p.add_argument("--knn", type=int, help="decode each waypoint to the mean of its k nearest (default 1); "
+                   "with --decode viterbi: its k candidates")
+    p.add_argument("--decode", help="exact (default: nearest neighbours) | viterbi (of each waypoint's knn "
+                   "nearest, the chain most likely under the model's A_Δ; no Δ label is read)")
+    p.add_argument("--viterbi-weight", type=float, metavar="W",
+                   help="viterbi: pull of each choice towards its own latent waypoint (default 0)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
     p.add_argument("--max-support", type=int, metavar="N",
                    help="decode among a seeded random subset of N held-out states (default: all of them)")
@@ -321,7 +326,8 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     )
     setup = OpenLoopSetup(
         dataset, grid_map, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
-        seed=cfg.seed, max_support=cfg.max_support, device=device,
+        seed=cfg.seed, max_support=cfg.max_support, device=device, decode=cfg.decode,
+        viterbi_weight=cfg.viterbi_weight,
         routes=_route_queries(cfg.routes or grid_map.name, grid_map, cfg.seed),
         alpha=float(dataset.meta.get("alpha", 0.9)),
     )
@@ -383,6 +389,8 @@ def _protocol(cfg: EvaluateConfig, dataset: Any, grid_map: Any, deltas: list[flo
         "delta_spec": cfg.delta,
         "n_waypoints": cfg.waypoints,
         "knn": cfg.knn,
+        "decode": cfg.decode,
+        "viterbi_weight": cfg.viterbi_weight,
         "queries": len(queries),
         "queries_requested": cfg.queries,
         "query_candidates": queries.candidates,

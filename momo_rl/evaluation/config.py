@@ -15,6 +15,7 @@ Nothing here imports torch: a bad value is answered before seconds of imports.
 
 from __future__ import annotations
 
+import math
 import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -24,6 +25,8 @@ import numpy as np
 
 from momo_rl.config import ConfigError
 from momo_rl.preference import check_delta
+
+DECODERS = ("exact", "viterbi")  # --decode: momo_rl.planning.planner.LatentPlanner's decode modes
 
 DEFAULT_RANGE_POINTS = 11
 # the RolloutConfig fields the closed-loop flags may set (momo_rl.evaluation.rollouts)
@@ -133,7 +136,9 @@ class EvaluateConfig:
     queries: int = 100
     seed: int = 0  # of the query set and the bootstrap
     waypoints: int = 12  # per plan, as the paper
-    knn: int = 1  # decode each waypoint to the mean of its k nearest
+    knn: int = 1  # decode each waypoint to the mean of its k nearest (viterbi: its k candidates)
+    decode: str = "exact"  # exact: nearest neighbour(s); viterbi: the chain most likely under A_Δ
+    viterbi_weight: float = 0.0  # viterbi: pull of each choice towards its own latent waypoint
     bootstrap: int = 1000  # resamples for the CIs
     max_support: int | None = None  # decode among a seeded subset of N held-out states (None: all)
     plot_queries: int = 4
@@ -160,6 +165,10 @@ class EvaluateConfig:
         for name in ("queries", "waypoints", "knn", "bootstrap"):
             if getattr(self, name) < 1:
                 raise EvaluationError(f"--{name} must be >= 1, got {getattr(self, name)}")
+        if self.decode not in DECODERS:
+            raise EvaluationError(f"--decode must be one of {', '.join(DECODERS)}, got {self.decode!r}")
+        if not (math.isfinite(self.viterbi_weight) and self.viterbi_weight >= 0):
+            raise EvaluationError(f"--viterbi-weight must be a finite number >= 0, got {self.viterbi_weight}")
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():

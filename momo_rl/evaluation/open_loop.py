@@ -126,6 +126,8 @@ class OpenLoopSetup:
     deltas: Sequence[float]
     n_waypoints: int = 12
     knn: int = 1
+    decode: str = "exact"  # or "viterbi" (the planner's decode modes that need no index)
+    viterbi_weight: float = 0.0
     n_boot: int = 1000
     seed: int = 0
     max_support: int | None = None
@@ -180,7 +182,8 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
                ) -> MethodResult:
     """Plans of every query (and route query) at every Δ, their costs, paths, SSE and route labels."""
     planner = MoMoPlanner(rep, setup.support_obs, setup.support_delta, setup.n_waypoints, knn=setup.knn,
-                          grid_map=setup.grid_map, device=setup.device)
+                          grid_map=setup.grid_map, device=setup.device, decode=setup.decode,
+                          viterbi_weight=setup.viterbi_weight)
     q = setup.queries.to(setup.device)
     plans = plan_on_grid(planner, q, setup.deltas)
     own, _ = planner.plan(q.start, q.goal, q.delta)

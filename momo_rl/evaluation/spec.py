@@ -7,7 +7,8 @@ coordinates (``plan_index``; the Drone's x, y, z), δ and clearance the spec's
 (:func:`~momo_rl.evaluation.paths.spec_geometry`: the Drone's only obstacle is the column, and the floor).
 What needs a grid map is skipped and recorded under ``protocol.skipped``: route-choice queries, the
 "retrieval" baseline and the ``grid_detour`` layer. ``--closed-loop`` flies the plans with the spec's
-reference tracker (``momo_rl.evaluation.spec_rollouts``).
+reference tracker and with any ``--tracker`` SAC checkpoint trained on the same env
+(``momo_rl.evaluation.spec_rollouts``).
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ def spec_setup(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]
         raise EvaluationError(f"--dataset {cfg.dataset}: {e}") from None
     return OpenLoopSetup(
         dataset, None, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
+        decode=cfg.decode, viterbi_weight=cfg.viterbi_weight,
         seed=cfg.seed, max_support=cfg.max_support, device=cfg.device, routes=None,
         plan_index=spec.plan_index, alpha=float(dataset.meta.get("alpha", 0.9)),
         geometry=spec_geometry(spec), retrieval=False,
@@ -54,10 +56,7 @@ def run_spec(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]) 
     from momo_rl.evaluation.cli import PROGRAM, _jsonable, closed_loop_config, load_methods
     from momo_rl.evaluation.open_loop import evaluate_open_loop, table
 
-    if cfg.closed_loop.enabled and cfg.closed_loop.tracker:
-        from momo_rl.evaluation.cli import EvaluationError
-
-        raise EvaluationError(f"--tracker: the {spec.name} closed loop flies its reference tracker only")
+    trackers = _trackers(cfg, spec) if cfg.closed_loop.enabled else None  # a bad one fails before the work
     methods, ivi, loaded = load_methods(cfg, dataset, cfg.device)
     setup = spec_setup(cfg, dataset, spec, deltas)
     report, results = evaluate_open_loop(methods, setup, ivi=ivi)
@@ -75,9 +74,20 @@ def run_spec(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]) 
             from momo_rl.evaluation.spec_rollouts import evaluate_spec_closed_loop
 
             closed = closed_loop_config(cfg, setup.alpha)
-            metrics["closed_loop"] = evaluate_spec_closed_loop(spec, setup, results, closed)
+            metrics["closed_loop"] = evaluate_spec_closed_loop(spec, setup, results, closed, trackers)
             atomic_write_json(tmp / "metrics.json", _jsonable(metrics))
     return metrics
+
+
+def _trackers(cfg: EvaluateConfig, spec: Any) -> tuple[dict[str, Any], dict[str, str]]:
+    from momo_rl.checkpoint import CheckpointError
+    from momo_rl.evaluation.cli import EvaluationError
+    from momo_rl.evaluation.spec_rollouts import load_spec_trackers
+
+    try:
+        return load_spec_trackers(spec, list(cfg.closed_loop.tracker), cfg.device)
+    except (CheckpointError, ValueError) as e:
+        raise EvaluationError(f"--tracker: {e}") from None
 
 
 def protocol(cfg: EvaluateConfig, dataset: Any, spec: Any, setup: Any, sse_reference: list[str]
@@ -91,7 +101,7 @@ def protocol(cfg: EvaluateConfig, dataset: Any, spec: Any, setup: Any, sse_refer
                          "train": dataset.meta.get("content_hash", {}).get("train")},
         "env_spec": spec.name, "map": dataset.meta.get("map"), "plan_index": list(spec.plan_index),
         "deltas": list(setup.deltas), "delta_spec": cfg.delta, "n_waypoints": cfg.waypoints,
-        "knn": cfg.knn,
+        "knn": cfg.knn, "decode": cfg.decode, "viterbi_weight": cfg.viterbi_weight,
         "queries": len(q), "queries_requested": cfg.queries, "query_candidates": q.candidates,
         "query_trajectories": [int(i) for i in q.trajectory],
         "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",

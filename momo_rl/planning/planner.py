@@ -90,7 +90,8 @@ class LatentPlanner(nn.Module):
     the queried Δ decode exactly either way (one embedding, computed once). ``"viterbi"``: of each
     waypoint's ``knn`` nearest held-out states (exact search), the sequence most likely under the
     Gauss-Markov chain of A_Δ with start and goal fixed (:mod:`momo_rl.planning.viterbi`); knn = 1 is
-    nearest neighbour.
+    nearest neighbour. ``viterbi_weight`` w > 0 pulls each choice towards its own latent waypoint
+    (−(w/2)‖x_t − z_t‖²; w → ∞ is nearest neighbour again).
 
     One planner may be shared by several threads: its per-Δ caches (frozen encoders, support indices,
     plan operators) are :class:`~momo_rl.planning.cache.LRUCache` s, and frozen encoders keep their
@@ -112,10 +113,14 @@ class LatentPlanner(nn.Module):
         device: torch.device | str | None = None,
         decode: Decode = "exact",
         index_config: GridIndexConfig | None = None,
+        viterbi_weight: float = 0.0,
     ) -> None:
         super().__init__()
         if decode not in (*DECODE_MODES, "viterbi"):
             raise ValueError(f"decode must be one of {(*DECODE_MODES, 'viterbi')}, got {decode!r}")
+        weight_ok = isinstance(viterbi_weight, (int, float)) and math.isfinite(viterbi_weight)
+        if not (weight_ok and viterbi_weight >= 0):
+            raise ValueError(f"viterbi_weight must be a finite number >= 0, got {viterbi_weight!r}")
         if index_config is not None and not isinstance(index_config, GridIndexConfig):
             raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
         missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
@@ -158,6 +163,7 @@ class LatentPlanner(nn.Module):
         self.solve_dtype = solve_dtype
         self.cache_size = cache_size
         self.decode: Decode = decode
+        self.viterbi_weight = float(viterbi_weight)
         self.index_config = index_config or GridIndexConfig()
         self._encoders: LRUCache[float, Callable[[Tensor], Tensor]] = LRUCache(cache_size)
         self._support = self._make_support()
@@ -330,7 +336,7 @@ class LatentPlanner(nn.Module):
                 idx = self.nearest_support_rows(value, z)
                 if self.decode == "viterbi":  # one of the knn nearest per waypoint: [..., n, 1]
                     idx = planner_viterbi_rows(self.representation, self.support_index(value), idx, z, z0, zg,
-                                               value)
+                                               value, self.viterbi_weight)
                 decoded = self.support_obs[idx].mean(-2) if self.knn > 1 else self.support_obs[idx[..., 0]]
                 if rows is None:
                     waypoints, latents = decoded, z

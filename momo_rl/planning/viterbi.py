@@ -115,7 +115,7 @@ def viterbi_decode(index, latents: Tensor, z0: Tensor, zg: Tensor, A: Tensor, c:
 
 
 def planner_viterbi_rows(representation, index, candidates: Tensor, latents: Tensor, z0: Tensor, zg: Tensor,
-                         delta: float) -> Tensor:
+                         delta: float, waypoint_weight: float = 0.0) -> Tensor:
     """``LatentPlanner(decode="viterbi")``: of each waypoint's ``knn`` nearest support rows [..., n, knn]
     (from ``index``, the planner's support index at this Δ), the ones on the most likely chain under the
     representation's A_Δ (its transition; the identity for kinds that plan by interpolation). Returns
@@ -125,5 +125,6 @@ def planner_viterbi_rows(representation, index, candidates: Tensor, latents: Ten
     delta_t = torch.tensor(delta, dtype=dtype, device=device) if representation.conditioned else None
     with torch.no_grad():
         A = representation.transition(delta_t).detach().to(dtype).reshape(d, d)
-    rows = viterbi_rows(index.embeddings, candidates, latents, z0, zg, A, float(representation.norm_target))
+    rows = viterbi_rows(index.embeddings, candidates, latents, z0, zg, A, float(representation.norm_target),
+                        waypoint_weight)
     return rows.unsqueeze(-1)
