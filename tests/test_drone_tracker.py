@@ -133,3 +133,12 @@ def test_trackers_are_refused_outside_the_env_they_were_trained_for(tiny_drone_t
     assert list(trackers) == ["geometric", "sac"] and "480 frames" in sources["sac"]
     with pytest.raises(ValueError, match="used twice"):
         load_spec_trackers(envs.get("drone"), [f"geometric={tiny_drone_tracker}"])
+
+
+def test_the_shipped_drone_tracker_reaches_fresh_goals() -> None:
+    from policies.goal_env import evaluate_goal_reaching
+
+    shipped = ROOT / "checkpoints" / "drone" / "tracker.pt"
+    policy = load_tracker(shipped, DRONE_ENV)
+    result = evaluate_goal_reaching(policy, policy.env_config, 64, seed=11)
+    assert result["success"] >= 0.95, result  # measured: 1.00 on 2 × 512 fresh goals (source.json)
