@@ -11,7 +11,8 @@ data's content hash, Δ scaler and environment (env id, map, observation size: `
 
 Choices where the paper is silent (each one a config key): positive offsets include k = 0 (IvI reference,
 ``include_zero``); InfoNCE keeps the positive in the denominators (paper's implementation note,
-``loss.convention``) and averages (row + column) / 2 over anchors; the norm statistic l2 averages ψ² over
+``loss.convention``) and averages (row + column) / 2 over anchors (``loss.reduction=sum``: the paper's sum,
+the log still shows the mean); the norm statistic l2 averages ψ² over
 the anchors and the positive futures (for MoMo each under its own Δ); the dual log λ has its own Adam
 parameter group (``loss.dual_lr``, default the model's lr) and is not part of the gradient clip
 (``clip_dual``). VIP-SA draws (o_0, o, o', g) tuples from single trajectories (``VIPSampler``); PCA-SA is
@@ -342,6 +343,7 @@ class Training:
             raise CheckpointError(f"{path} is a weights-only export (no optimizer or RNG state): "
                                   "it loads for planning but cannot resume training")
         ckpt.config.get("model", {}).setdefault("repr_index", [])  # older runs: the encoder saw every dim
+        ckpt.config.get("loss", {}).setdefault("reduction", "mean")  # older runs: the mean over anchors
         check_compatible(ckpt, config=self.config_dict, dataset_hash=self.dataset.content_hash,
                          kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
         self.model.load_state_dict(ckpt.state["model"])
@@ -373,7 +375,8 @@ class Training:
             return loss, torch.stack([loss.detach(), loss.new_zeros(()), l2])
         loss, metrics, l2 = contrastive_loss(model, batch["anchor"], batch["future"], batch["delta"],
                                              loss_cfg.convention, loss_cfg.negatives_group, loss_cfg.bf16)
-        return loss + self.dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
+        scale = batch["anchor"].shape[0] if loss_cfg.reduction == "sum" else 1  # the log keeps the mean
+        return scale * loss + self.dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
 
     def objective(self) -> Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]:
         """The per-step loss function: this rank's share under torchrun, compiled with ``compile=true``."""

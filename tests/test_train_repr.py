@@ -270,3 +270,33 @@ def test_sigterm_stops_at_a_step_boundary_with_an_exact_checkpoint(datasets, tmp
     a, b = _weights(full), _weights(resumed)
     assert all(torch.equal(a[k], b[k]) for k in a)
     assert signal.getsignal(signal.SIGTERM) is before  # handlers restored
+
+
+def test_the_papers_summed_loss_logs_the_mean_and_trains_differently(datasets, tmp_path):
+    mean = train_repr.main(_cfg(datasets[0], tmp_path / "mean", "model.kind=momo", "steps=5", "log_every=1"))
+    summed = train_repr.main(_cfg(datasets[0], tmp_path / "sum", "model.kind=momo", "steps=5", "log_every=1",
+                                  "loss.reduction=sum"))
+    with (mean / "metrics.csv").open() as f, (summed / "metrics.csv").open() as g:
+        first_mean, first_sum = next(csv.DictReader(f)), next(csv.DictReader(g))
+    assert float(first_mean["loss"]) == pytest.approx(float(first_sum["loss"]), rel=1e-6)  # same batch, mean
+    a, b = _weights(mean), _weights(summed)
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # the sum changes the clip's and the dual's bite
+    with pytest.raises(ValueError, match="loss.reduction"):
+        _cfg(datasets[0], tmp_path / "bad", "loss.reduction=max").validate()
+
+
+def test_a_run_from_before_loss_reduction_resumes(datasets, tmp_path):
+    import json
+
+    from momo_rl.checkpoint import save_checkpoint
+
+    run = train_repr.main(_cfg(datasets[0], tmp_path / "old", "steps=10"))
+    ckpt = load_checkpoint(run)
+    del ckpt.config["loss"]["reduction"]  # as saved by an older version
+    save_checkpoint(ckpt.path, kind=ckpt.kind, step=ckpt.step, config=ckpt.config, state=ckpt.state,
+                    rng=ckpt.rng, dataset_hash=ckpt.dataset_hash, scaler=ckpt.scaler, extra=ckpt.extra)
+    config = json.loads((run / "config.json").read_text())
+    del config["loss"]["reduction"]
+    (run / "config.json").write_text(json.dumps(config))
+    train_repr.main(_cfg(datasets[0], run, "steps=15", "resume=true"))
+    assert load_checkpoint(run).step == 15

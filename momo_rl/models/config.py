@@ -66,6 +66,9 @@ class LossConfig:
     # "softmax": diagonal in the denominator (the paper's implementation note, default);
     # "exclude_positive": the equation's j ≠ i denominators; "ivi_code": the IvI reference code's variant
     convention: str = "softmax"
+    # "mean" over anchors (the IvI reference code's normalisation, default) or "sum" (the paper's Σ_i):
+    # the sum scales the InfoNCE gradient by the batch size against the 1.0 clip and the dual's λ·l2
+    reduction: str = "mean"
     # approximations, off by default: contrast only inside groups of this many pairs (0 = the whole batch),
     # and bf16 autocast of the B×B conditioned future encoding
     negatives_group: int = 0
@@ -79,6 +82,8 @@ class LossConfig:
         if self.convention not in ("softmax", "exclude_positive", "ivi_code"):
             raise ValueError(f"loss.convention must be softmax | exclude_positive | ivi_code, got "
                              f"{self.convention!r}")
+        if self.reduction not in ("mean", "sum"):
+            raise ValueError(f"loss.reduction must be mean | sum, got {self.reduction!r}")
         if self.negatives_group < 0:
             raise ValueError(f"loss.negatives_group must be >= 0, got {self.negatives_group}")
         if not self.dual_init > 0:
