@@ -164,3 +164,27 @@ def test_env_point_hands_over_to_reproduce_point(reproduce, tmp_path, capfd):
     out = capfd.readouterr().out
     assert "reproduce_point.py --dry-run --maps contour" in out
     assert "configs/repr/contour.yaml model.kind=momo" in out and "model.kind=ivi " in out
+
+
+def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
+    table = load_script("scripts/ablation_table.py")
+    for name, decode in (("exact", "exact"), ("vit", "viterbi")):
+        metrics = synthetic_metrics()
+        metrics["protocol"] |= {"decode": decode, "knn": 16 if decode == "viterbi" else 1}
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "metrics.json").write_text(json.dumps(metrics))
+    out = tmp_path / "ablations.json"
+    out.write_text(json.dumps({"other": {"kept": True}}))
+    argv = ["--name", "decoding", "--map", "drone", "--variants", f"exact={tmp_path / 'exact'}",
+            f"vit={tmp_path / 'vit'}", "--out", str(out)]
+    assert table.main(argv) == 0
+    written = json.loads(out.read_text())
+    assert written["other"] == {"kept": True} and "ablation_table.py --name decoding" in \
+        written["decoding"]["drone"]["command"]
+    rows = written["decoding"]["drone"]["variants"]
+    assert (rows["vit"]["decode"], rows["vit"]["knn"], rows["exact"]["decode"]) == ("viterbi", 16, "exact")
+    assert rows["exact"]["path_cvar_rho"] == 0.9 and rows["exact"]["seeds_path_cvar_rho"] == [0.9, 0.9]
+    assert "| vit | 0.90" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        table.main(["--name", "d", "--map", "m", "--variants", f"x={tmp_path / 'missing'}",
+                    "--out", str(out)])
