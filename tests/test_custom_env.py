@@ -218,7 +218,8 @@ def test_the_dataset_is_labelled_by_the_library(trained: tuple[Path, Path]) -> N
     assert rep.obs_dim == 6 and rep.encoder.in_dim == 6 and rep.latent_dim == 4
 
 
-def test_evaluate_open_and_closed_loop_on_the_custom_env(trained: tuple[Path, Path], tmp_path: Path) -> None:
+def test_evaluate_open_and_closed_loop_on_the_custom_env(trained: tuple[Path, Path], tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture) -> None:
     data, run = trained
     out = tmp_path / "eval"
     argv = ["--checkpoint", str(run), "--dataset", str(data), "--delta", "0,0.5,1", "--queries", "4",
@@ -241,6 +242,11 @@ def test_evaluate_open_and_closed_loop_on_the_custom_env(trained: tuple[Path, Pa
     assert row["min_success"] == 1.0  # the PD tracker reaches every goal within 200 steps
     assert row["control_fixed_plan_rho"] == 0.0  # the same plan at every Δ flies the same way
     assert (out / "plans_momo.png").is_file()
+    # its rollout takes no policy=, so a learned tracker is refused before any work
+    refused = [*argv[:-11], "--out", str(tmp_path / "x"), "--closed-loop", "--tracker", "t.pt"]
+    capsys.readouterr()
+    assert cli.main(refused) == 2 and not (tmp_path / "x").exists()
+    assert "flies its reference tracker only" in capsys.readouterr().err
 
 
 def test_the_rollout_flies_hand_made_plans(registered) -> None:

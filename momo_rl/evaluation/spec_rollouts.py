@@ -24,6 +24,7 @@ CVaR.
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable
 from typing import Any
@@ -124,6 +125,8 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
     )
 
 
+# env name -> rollout(spec, starts, waypoints, goals, cfg[, policy=...]); with a ``policy`` keyword the env's
+# closed loop also flies learned trackers (``--tracker``), without one its reference tracker only
 SPEC_ROLLOUTS: dict[str, Callable[..., Rollouts]] = {"drone": roll_out_drone}
 
 
@@ -147,7 +150,8 @@ def _execute(spec: Any, setup: Any, plans: np.ndarray, cfg: ClosedLoopConfig, la
     preference = torch.as_tensor(np.tile(np.asarray(setup.deltas, dtype=np.float64), q))
     decoded = torch.as_tensor(plans[..., idx].reshape(q * k, plans.shape[2], -1))
     waypoints, _ = layer(torch.as_tensor(start), decoded, torch.as_tensor(goal), preference)
-    r = rollout_function(spec)(spec, start, waypoints.double().numpy(), goal, cfg.rollout, policy=policy)
+    learned = {} if policy is None else {"policy": policy}  # a registered rollout may fly its tracker only
+    r = rollout_function(spec)(spec, start, waypoints.double().numpy(), goal, cfg.rollout, **learned)
     s = summarize_closed_loop(r, q, list(setup.deltas), n_boot=cfg.bootstrap, seed=cfg.seed)
     s["wall_s"] = round(r.wall_s, 2)
     return s
@@ -185,6 +189,9 @@ def load_spec_trackers(spec: Any, items: list[str], device: Any = "cpu"
 
     trackers: dict[str, Any] = {TRACKER: None}
     sources = {TRACKER: "the spec's reference tracker (Drone: Lee SE(3) controller + waypoint follower)"}
+    if items and "policy" not in inspect.signature(rollout_function(spec)).parameters:
+        raise ValueError(f"the {spec.name} closed loop flies its reference tracker only (its rollout "
+                         "function takes no policy=)")
     env = GoalEnvConfig(kind=spec.name, goal_index=list(spec.plan_index))
     for name, path in tracker_paths(items, (TRACKER,)).items():
         trackers[name] = load_tracker(path, env, device=device)
