@@ -21,6 +21,7 @@ fitted by one SVD and saved as a step-0 checkpoint.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import os
 import signal
@@ -130,6 +131,18 @@ from momo_rl.runs import (  # noqa: E402
     start_fresh,
     start_wandb,
 )
+
+# keys a run from before they existed lacks, with the value its training had: such a run still resumes
+LEGACY_DEFAULTS = {("model", "repr_index"): [],  # the encoder saw every dim
+                   ("loss", "reduction"): "mean"}  # the mean over anchors
+
+
+def with_legacy_defaults(config: dict) -> dict:
+    """A stored run's ``config`` (changed in place, returned) with the :data:`LEGACY_DEFAULTS` it lacks."""
+    for (section, key), value in LEGACY_DEFAULTS.items():
+        config.get(section, {}).setdefault(key, copy.deepcopy(value))
+    return config
+
 
 # Keys a resumed run may change; anything else must match the checkpoint (model, loss, data, optimiser).
 RESUMABLE_KEYS = ("steps", "resume", "overwrite", "device", "threads", "flush_denormal", "compile",
@@ -342,8 +355,7 @@ class Training:
         if "exported_from" in ckpt.extra:
             raise CheckpointError(f"{path} is a weights-only export (no optimizer or RNG state): "
                                   "it loads for planning but cannot resume training")
-        ckpt.config.get("model", {}).setdefault("repr_index", [])  # older runs: the encoder saw every dim
-        ckpt.config.get("loss", {}).setdefault("reduction", "mean")  # older runs: the mean over anchors
+        with_legacy_defaults(ckpt.config)
         check_compatible(ckpt, config=self.config_dict, dataset_hash=self.dataset.content_hash,
                          kind=REPRESENTATION_KIND, may_differ=RESUMABLE_KEYS)
         self.model.load_state_dict(ckpt.state["model"])

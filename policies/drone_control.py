@@ -258,13 +258,11 @@ class PolicyWaypointFollower(DroneWaypointFollower):
         import torch
         from tensordict import TensorDict
 
+        from momo_rl.evaluation.rollouts import carrot
+
         pos = observation[:, :3]
         self.advance(pos)
-        goal = self.target
-        if self.lookahead > 0:
-            to_target = self.target - pos
-            dist = np.linalg.norm(to_target, axis=-1, keepdims=True)
-            goal = pos + to_target * np.minimum(1.0, self.lookahead / np.maximum(dist, 1e-9))
+        goal = carrot(torch.as_tensor(pos), torch.as_tensor(self.target), self.lookahead)
         td = TensorDict({"observation": torch.as_tensor(observation, dtype=torch.float32),
-                         "goal": torch.as_tensor(goal, dtype=torch.float32)}, batch_size=[len(pos)])
+                         "goal": goal.float()}, batch_size=[len(pos)])
         return self.policy(td).get("action").detach().cpu().numpy().astype(np.float64)

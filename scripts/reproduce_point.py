@@ -277,11 +277,10 @@ class Pipeline:
             argv += ["--config", _rel(f)]
         argv += overrides
         if (run_dir / "config.json").exists():
-            # train_repr fills obs_dim (and an empty repr_index) in from the dataset; the rest must be what
-            # we ask for now.
-            # a key an older run's config lacks had its default then
-            stored = {**flatten_config(to_dict(train_repr.Config())),
-                      **flatten_config(json.loads((run_dir / "config.json").read_text()))}
+            # train_repr fills obs_dim (and an empty repr_index) in from the dataset, and resumes a run from
+            # before a key existed (LEGACY_DEFAULTS); the rest must be what we ask for now.
+            stored = flatten_config(train_repr.with_legacy_defaults(
+                json.loads((run_dir / "config.json").read_text())))
             wanted = flatten_config(to_dict(cfg))
             filled = {"model.obs_dim"} | ({"model.repr_index"} if not cfg.model.repr_index else set())
             differ = sorted(k for k in set(stored) | set(wanted) if stored.get(k) != wanted.get(k)

@@ -37,7 +37,16 @@ if TYPE_CHECKING:  # the simulator and controllers live in policies/, imported w
     from policies.goal_env import GoalEnvConfig
     from policies.pd import PDConfig
 
-__all__ = ["PDTracker", "RolloutConfig", "Rollouts", "WaypointFollower", "make_tracker", "roll_out"]
+__all__ = ["PDTracker", "RolloutConfig", "Rollouts", "WaypointFollower", "carrot", "make_tracker", "roll_out"]
+
+
+def carrot(pos: torch.Tensor, target: torch.Tensor, lookahead: float) -> torch.Tensor:
+    """The goal a tracker is fed: the point at most ``lookahead`` from ``pos`` towards ``target`` (the target
+    itself when ``lookahead`` <= 0); keeps a far waypoint inside a learned tracker's training range."""
+    if lookahead <= 0:
+        return target
+    step = target - pos
+    return pos + step * (lookahead / step.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
 
 
 @dataclass
@@ -110,12 +119,7 @@ class WaypointFollower(Transform):
 
     def _fed(self, pos: torch.Tensor) -> torch.Tensor:
         """The tracker's goal: the current target, or a carrot towards it (``lookahead``)."""
-        target = self._current()
-        if self.lookahead <= 0:
-            return target
-        step = target - pos
-        scale = (self.lookahead / step.norm(dim=-1, keepdim=True).clamp_min(1e-9)).clamp(max=1.0)
-        return pos + step * scale
+        return carrot(pos, self._current(), self.lookahead)
 
     def _reset(self, tensordict: TensorDictBase, tensordict_reset: TensorDictBase) -> TensorDictBase:
         reset = tensordict.get("_reset", None) if tensordict is not None else None

@@ -195,8 +195,7 @@ def load_spec_trackers(spec: Any, items: list[str], device: Any = "cpu"
     env = GoalEnvConfig(kind=spec.name, goal_index=list(spec.plan_index))
     for name, path in tracker_paths(items, (TRACKER,)).items():
         trackers[name] = load_tracker(path, env, device=device)
-        sources[name] = (f"{path} (SAC, {trackers[name].trained_frames} frames; its actions go through "
-                         "the vehicle's onboard controller)")
+        sources[name] = f"{path} (SAC tracker, {trackers[name].trained_frames} frames)"
     return trackers, sources
 
 
