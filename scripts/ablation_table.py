@@ -30,7 +30,8 @@ from momo_rl.evaluation.behaviour import behaviour_from_metrics  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
 ROW_KEYS = ("path_cvar_rho", "path_cvar_rho_ci", "path_cvar_rho_seed_mean", "path_delta_c", "waypoint_rho",
-            "waypoint_delta_c", "sse_ratio", "leg_collision_frac", "route_change_frac", "safe_route_frac")
+            "waypoint_delta_c", "sse_ratio", "leg_collision_frac", "route_change_frac", "safe_route_frac",
+            "risky_route_frac")
 
 
 @dataclass

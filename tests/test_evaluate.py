@@ -346,3 +346,36 @@ def test_load_representation_checks_the_dataset_environment(workspace) -> None:
     with pytest.raises(CheckpointError, match="map 'contour'.*map 'four_obstacles'"):
         load_representation(workspace["contour_env"], dataset=workspace["same_map"])
     assert load_representation(workspace["momo"]).dataset_env is None  # older checkpoint: no record
+
+
+def test_learning_curve_evaluates_each_kept_checkpoint_once(workspace, tmp_path, capsys) -> None:
+    from momo_rl.checkpoint import checkpoint_path
+    from momo_rl.runs import load_script
+
+    curve = load_script("scripts/learning_curve.py")
+    run = tmp_path / "run"
+    steps = (100, 200)
+    for step in steps:
+        checkpoint_path(run, step).parent.mkdir(parents=True, exist_ok=True)
+        checkpoint_path(run, step).write_bytes(Path(workspace["momo"]).read_bytes())
+    (run / "metrics.csv").write_text("step,loss,elapsed_s\n100,1.0,5.0\n200,0.9,10.5\n")
+    out = tmp_path / "curves.json"
+    out.write_text(json.dumps({MAP: {"kept": {"points": []}}}))
+    argv = ["--run", str(run), "--name", "tiny", "--dataset", str(workspace["data"]), "--out", str(out),
+            "--", "--delta", "0,1", "--queries", "4", "--bootstrap", "20", "--threads", "1"]
+    assert curve.main(argv) == 0, capsys.readouterr().err
+    written = json.loads(out.read_text())[MAP]
+    assert "kept" in written  # other curves of the map are kept
+    points = written["tiny"]["points"]
+    assert [p["step"] for p in points] == list(steps)
+    assert [p["train_elapsed_s"] for p in points] == [5.0, 10.5]
+    assert all(0 <= p["route_change_frac"] <= 1 and p["checkpoints"][0].endswith(f"step_{p['step']:09d}.pt")
+               for p in points)
+    assert written["tiny"]["evaluate_args"][:2] == ["--delta", "0,1"]
+    assert (tmp_path / f"curves_{MAP}_tiny.png").read_bytes()[:4] == b"\x89PNG"
+    # a rerun (e.g. while training adds checkpoints) reuses the finished evaluations
+    first = (run / "eval" / "step_100" / "metrics.json").stat().st_mtime_ns
+    assert curve.main(argv) == 0
+    assert (run / "eval" / "step_100" / "metrics.json").stat().st_mtime_ns == first
+    with pytest.raises(SystemExit):
+        curve.main(["--run", str(tmp_path / "missing"), "--name", "x", "--dataset", str(workspace["data"])])

@@ -4,7 +4,8 @@
 
     {method: {"path_cvar_rho", "path_delta_c", "path_r_norm", "waypoint_rho", "waypoint_delta_c",
               "sse_ratio", "leg_collision_frac", "plans_with_collision_frac", "route_change_frac",
-              "safe_route_frac": {"0": .., "1": ..}, "safe_route_frac_by_delta", "seeds": [..],
+              "safe_route_frac": {"0": .., "1": ..}, "safe_route_frac_by_delta",
+              "risky_route_frac": {"0": .., "1": ..}, "seeds": [..],
               "closed_loop": {tracker: {layer: {"spearman_delta_cvar", "min_success",
               "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}
 
@@ -85,6 +86,7 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
     routes = [s["routes"]["safe_route_frac"] for s in m["seeds"] if s.get("routes")]
     # the share on the safe route per Δ, averaged over the training seeds like route_change_frac
     safe = {d: float(np.mean([r[d] for r in routes])) for d in routes[0]} if routes else None
+    risky = [s["routes"]["risky_route_frac"] for s in m["seeds"] if s.get("routes")]
     return {
         "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
         "path_cvar_rho_ci": averaged["path_cvar"].get("spearman_rho_ci"),  # bootstrap over queries
@@ -98,6 +100,9 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
         "route_change_frac": m["summary"].get("route_change_frac"),
         "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
         "safe_route_frac_by_delta": safe,
+        # the short risky passage's share at Δ = 0 / 1 (the route maps' bar asks for it at Δ = 1)
+        "risky_route_frac": None if not risky
+        else {d: float(np.mean([r[d] for r in risky])) for d in ("0", "1")},
         "seeds": [_seed_entry(s) for s in m["seeds"]],
         "closed_loop": closed_loop_entry(closed, name),
     }

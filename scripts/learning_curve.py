@@ -1,0 +1,141 @@
+"""Learning curve of the behaviour metrics: evaluate every kept checkpoint of one training run.
+
+    python train_repr.py --config configs/repr/four_obstacles.yaml seed=0 steps=75000 \
+        checkpoint_every=7500 keep_checkpoints=0 out_dir=runs/ablations/four_obstacles/curve-s0
+    python scripts/learning_curve.py --run runs/ablations/four_obstacles/curve-s0 --name momo_s0 \
+        --dataset data/four_obstacles --out results/point/learning_curves.json -- --queries 100 --threads 1
+
+Each checkpoint ``step_*.pt`` of ``--run`` gets one ``evaluate`` (open loop, the map's route queries, every
+argument after ``--`` passed on) into ``<eval-root>/step_<N>``; a finished one (its ``metrics.json``) is
+reused, so the script can be rerun while the training is still writing checkpoints. Each point is the
+method's behaviour row (the ablation table's keys: path-CVaR ρ with its CI, route change, safe and risky
+route shares at Δ = 0 / 1, legs through obstacles, waypoint ρ) plus the step and the training's elapsed
+seconds at that step (its ``metrics.csv``). The curve is merged into ``--out`` under ``<map>/<name>`` as
+``{"command", "run", "evaluate_args", "points": [...]}`` and drawn next to it as ``<stem>_<map>_<name>.png``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO_ROOT))
+sys.path.insert(0, str(REPO_ROOT / "scripts"))
+
+from ablation_table import variant_row  # noqa: E402
+
+from momo_rl.checkpoint import list_checkpoints  # noqa: E402
+from momo_rl.evaluation import cli as evaluate_cli  # noqa: E402
+from momo_rl.io import atomic_write_json  # noqa: E402
+
+
+def _f(v: float | None) -> str:
+    return "—" if v is None else f"{v:.2f}"
+
+
+def elapsed_by_step(run: Path) -> dict[int, float]:
+    """Training seconds at each logged step (``metrics.csv``); empty when the run has no log."""
+    log = run / "metrics.csv"
+    if not log.is_file():
+        return {}
+    with log.open() as f:
+        return {int(r["step"]): float(r["elapsed_s"]) for r in csv.DictReader(f) if r.get("elapsed_s")}
+
+
+def evaluate_checkpoint(ckpt: Path, out: Path, method: str, dataset: str, extra: Sequence[str]) -> Path:
+    """One ``evaluate`` of one checkpoint into ``out``, unless ``out/metrics.json`` already exists."""
+    if not (out / "metrics.json").is_file():
+        argv = ["--checkpoints", f"{method}={ckpt}", "--dataset", dataset, "--out", str(out), "--overwrite",
+                *extra]
+        if evaluate_cli.main(argv) != 0:
+            raise RuntimeError(f"evaluate failed on {ckpt}")
+    return out
+
+
+def curve_points(run: Path, eval_root: Path, method: str, dataset: str, extra: Sequence[str]
+                 ) -> list[dict[str, Any]]:
+    checkpoints = list_checkpoints(run)
+    if not checkpoints:
+        raise ValueError(f"{run} holds no step_*.pt checkpoint (train with keep_checkpoints=0)")
+    elapsed = elapsed_by_step(run)
+    points = []
+    for step, ckpt in checkpoints:
+        if step == 0:
+            continue
+        done = evaluate_checkpoint(ckpt, eval_root / f"step_{step}", method, dataset, extra)
+        row = variant_row(done, method)
+        points.append({"step": step, "train_elapsed_s": elapsed.get(step), **row})
+        print(f"step {step}: path-CVaR rho {_f(row['path_cvar_rho'])}, route change "
+              f"{_f(row['route_change_frac'])}, safe at 0 {_f((row['safe_route_frac'] or {}).get('0'))}")
+    return points
+
+
+def plot(points: list[dict[str, Any]], title: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    def value(v: float | None) -> float:  # an undefined ρ (a flat curve) is a gap in the line
+        return float("nan") if v is None else v
+
+    steps = [p["step"] for p in points]
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    ci = [p["path_cvar_rho_ci"] or (None, None) for p in points]
+    a.plot(steps, [value(p["path_cvar_rho"]) for p in points], "o-", label="path-CVaR ρ (CI over queries)")
+    a.fill_between(steps, [value(c[0]) for c in ci], [value(c[1]) for c in ci], alpha=0.2)
+    a.plot(steps, [value(p["waypoint_rho"]) for p in points], "s--", label="waypoint ρ")
+    a.set(xlabel="training step", ylabel="Spearman(Δ, cost)", ylim=(-1, 1))
+    a.legend()
+    b.plot(steps, [value(p["route_change_frac"]) for p in points], "o-", label="route change Δ 0 ↔ 1")
+    b.plot(steps, [value((p["safe_route_frac"] or {}).get("0")) for p in points], "s-",
+           label="safe route at Δ = 0")
+    b.plot(steps, [value((p["risky_route_frac"] or {}).get("1")) for p in points], "^-",
+           label="risky route at Δ = 1")
+    b.set(xlabel="training step", ylabel="share of route queries", ylim=(0, 1))
+    b.legend()
+    fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    import argparse
+
+    argv = list(sys.argv[1:] if argv is None else argv)
+    extra = argv[argv.index("--") + 1:] if "--" in argv else []
+    own = argv[:argv.index("--")] if "--" in argv else argv
+    parser = argparse.ArgumentParser(prog="learning_curve.py", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--run", required=True, help="train_repr run directory (kept step_*.pt checkpoints)")
+    parser.add_argument("--name", required=True, help="the curve's name, e.g. momo_s0 or loss_sum_s0")
+    parser.add_argument("--dataset", required=True)
+    parser.add_argument("--method", default="momo")
+    parser.add_argument("--eval-root", help="evaluate outputs (default: <run>/eval)")
+    parser.add_argument("--out", default="results/point/learning_curves.json")
+    args = parser.parse_args(own)
+    run = Path(args.run)
+    if not run.is_dir():
+        parser.error(f"--run {run} is not a directory")
+    meta = json.loads((Path(args.dataset) / "meta.json").read_text())
+    map_name = meta["map"]
+    points = curve_points(run, Path(args.eval_root or run / "eval"), args.method, args.dataset, extra)
+    out = Path(args.out)
+    merged = json.loads(out.read_text()) if out.is_file() else {}
+    merged.setdefault(map_name, {})[args.name] = {
+        "command": "python scripts/learning_curve.py " + " ".join(argv), "run": str(run),
+        "evaluate_args": extra, "points": points}
+    atomic_write_json(out, merged)
+    figure = out.with_name(f"{out.stem}_{map_name}_{args.name}.png")
+    plot(points, f"{map_name}: {args.name}", figure)
+    print(f"wrote {out} and {figure}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
