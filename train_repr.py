@@ -87,6 +87,9 @@ class Config:
             raise ValueError(f"lr must be > 0, got {self.lr}")
         if self.loss.negatives_group and self.batch_size % self.loss.negatives_group:
             raise ValueError(f"batch_size {self.batch_size} is not a multiple of loss.negatives_group")
+        if self.loss.preference_weight and self.model.kind != "momo":
+            raise ValueError(f"loss.preference_weight contrasts preferences of a Δ-conditioned encoder: momo "
+                             f"only, not {self.model.kind}")
         if self.wandb_mode not in ("offline", "online"):
             raise ValueError(f"wandb_mode must be offline | online, got {self.wandb_mode!r}")
 
@@ -134,7 +137,9 @@ from momo_rl.runs import (  # noqa: E402
 
 # keys a run from before they existed lacks, with the value its training had: such a run still resumes
 LEGACY_DEFAULTS = {("model", "repr_index"): [],  # the encoder saw every dim
-                   ("loss", "reduction"): "mean"}  # the mean over anchors
+                   ("loss", "reduction"): "mean",  # the mean over anchors
+                   ("loss", "preference_weight"): 0.0,  # no preference-contrastive term
+                   ("loss", "preference_candidates"): 16}
 
 
 def with_legacy_defaults(config: dict) -> dict:
@@ -385,15 +390,21 @@ class Training:
                                batch["delta"], loss_cfg.vip_gamma, loss_cfg.vip_eps)
             l2 = model.encode(batch["obs"], batch["delta"]).detach().pow(2).mean()
             return loss, torch.stack([loss.detach(), loss.new_zeros(()), l2])
+        weight = loss_cfg.preference_weight
         loss, metrics, l2 = contrastive_loss(model, batch["anchor"], batch["future"], batch["delta"],
-                                             loss_cfg.convention, loss_cfg.negatives_group, loss_cfg.bf16)
+                                             loss_cfg.convention, loss_cfg.negatives_group, loss_cfg.bf16,
+                                             loss_cfg.preference_candidates if weight else 0)
+        objective = loss + weight * metrics["preference"] if weight else loss
         scale = batch["anchor"].shape[0] if loss_cfg.reduction == "sum" else 1  # the log keeps the mean
-        return scale * loss + self.dual(l2), torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
+        logged = torch.stack([loss.detach(), metrics["accuracy"], l2.detach()])
+        return scale * objective + self.dual(l2), logged
 
     def objective(self) -> Callable[[dict[str, torch.Tensor]], tuple[torch.Tensor, torch.Tensor]]:
         """The per-step loss function: this rank's share under torchrun, compiled with ``compile=true``."""
         loss_fn = self.loss_fn
         if self.dist_ctx is not None:
+            if self.cfg.loss.preference_weight:
+                raise ValueError("loss.preference_weight is single-process only (torchrun: set it to 0)")
             self.dist_ctx.broadcast_parameters([self.model, self.dual])  # identical starting points
             loss_fn = distributed.objective_fn(self.model, self.dual, self.dist_ctx, self.cfg.loss)
         return torch.compile(loss_fn, mode=self.cfg.compile_mode) if self.cfg.compile else loss_fn

@@ -11,6 +11,7 @@ from momo_rl.models.losses import (
     conditioned_info_nce_reference,
     contrastive_loss,
     info_nce,
+    preference_nce,
     vip_loss,
 )
 
@@ -43,6 +44,35 @@ def test_conditioned_loss_matches_slow_reference_value_and_gradient(convention, 
     torch.testing.assert_close(fast, slow, rtol=1e-10, atol=1e-10)
     for x, y in zip(g_fast, g_slow):
         torch.testing.assert_close(x, y, rtol=1e-8, atol=1e-10)
+
+
+@pytest.mark.parametrize("film_inner", [False, True])
+def test_preference_logits_and_loss_match_plain_encode_calls(film_inner):
+    m = _momo(film_inner=film_inner)
+    a, f, d = _batch(10, seed=1)
+    C = 4
+    P = m.preference_logits(a, f, d, C)
+    slow = torch.stack([-0.5 * ((m.encode(a, d[c].expand(10, 1)) @ m.transition(d[c]).reshape(4, 4).T
+                                 - m.encode(f, d[c].expand(10, 1))) ** 2).sum(-1) for c in range(C)], 1)
+    torch.testing.assert_close(P, slow, rtol=1e-10, atol=1e-10)
+    _, metrics, _ = contrastive_loss(m, a, f, d, preference_candidates=C)
+    phi = torch.stack([m.transition(d[i]).reshape(4, 4) @ m.encode(a[i], d[i]) for i in range(10)])
+    own = -0.5 * ((phi - m.encode(f, d)) ** 2).sum(-1)  # log S^{Δi}_ii
+    terms = [torch.logsumexp(torch.cat([own[i:i + 1], slow[i, [c for c in range(C) if c != i]]]), 0) - own[i]
+             for i in range(10)]
+    torch.testing.assert_close(metrics["preference"], torch.stack(terms).mean(), rtol=1e-10, atol=1e-10)
+    grads = torch.autograd.grad(metrics["preference"], list(m.film.parameters()))
+    assert any(g.abs().sum() > 0 for g in grads)  # it trains the conditioning
+
+
+def test_preference_loss_is_chance_when_every_pair_has_one_preference():
+    m = _momo()
+    a, f, _ = _batch(10, seed=2)
+    d = torch.full((10, 1), 0.4, dtype=torch.float64)
+    positive = m.contrastive_logits(a, f, d)[0].diagonal(dim1=-2, dim2=-1).reshape(-1)
+    # rows 0..3 have 3 alternatives besides themselves, rows 4..9 have 4, all scoring like the positive
+    expected = (4 * math.log(4) + 6 * math.log(5)) / 10
+    assert preference_nce(m, a, f, d, positive, 4).item() == pytest.approx(expected, rel=1e-12)
 
 
 def test_conditioned_loss_matches_reference_in_float32():

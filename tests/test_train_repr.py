@@ -285,6 +285,21 @@ def test_the_papers_summed_loss_logs_the_mean_and_trains_differently(datasets, t
         _cfg(datasets[0], tmp_path / "bad", "loss.reduction=max").validate()
 
 
+def test_the_preference_term_trains_the_conditioning_differently_and_only_for_momo(datasets, tmp_path):
+    base = train_repr.main(_cfg(datasets[0], tmp_path / "base", "model.kind=momo", "steps=5", "log_every=1"))
+    pref = train_repr.main(_cfg(datasets[0], tmp_path / "pref", "model.kind=momo", "steps=5", "log_every=1",
+                                "loss.preference_weight=1.0", "loss.preference_candidates=8"))
+    with (base / "metrics.csv").open() as f, (pref / "metrics.csv").open() as g:
+        first_base, first_pref = next(csv.DictReader(f)), next(csv.DictReader(g))
+    assert float(first_base["loss"]) == pytest.approx(float(first_pref["loss"]), rel=1e-6)  # the log: InfoNCE
+    a, b = _weights(base), _weights(pref)
+    assert any(not torch.equal(a[k], b[k]) for k in a if k.startswith("film."))
+    for bad, match in (("model.kind=ivi_sa", "momo only"), ("loss.preference_weight=-1", "preference_weight"),
+                       ("loss.preference_candidates=0", "preference_candidates")):
+        with pytest.raises(ValueError, match=match):
+            _cfg(datasets[0], tmp_path / "bad", "loss.preference_weight=1", bad).validate()
+
+
 def test_a_run_from_before_loss_reduction_resumes(datasets, tmp_path):
     import json
 
@@ -292,11 +307,13 @@ def test_a_run_from_before_loss_reduction_resumes(datasets, tmp_path):
 
     run = train_repr.main(_cfg(datasets[0], tmp_path / "old", "steps=10"))
     ckpt = load_checkpoint(run)
-    del ckpt.config["loss"]["reduction"]  # as saved by an older version
+    for key in ("reduction", "preference_weight", "preference_candidates"):
+        del ckpt.config["loss"][key]  # as saved by an older version
     save_checkpoint(ckpt.path, kind=ckpt.kind, step=ckpt.step, config=ckpt.config, state=ckpt.state,
                     rng=ckpt.rng, dataset_hash=ckpt.dataset_hash, scaler=ckpt.scaler, extra=ckpt.extra)
     config = json.loads((run / "config.json").read_text())
-    del config["loss"]["reduction"]
+    for key in ("reduction", "preference_weight", "preference_candidates"):
+        del config["loss"][key]
     (run / "config.json").write_text(json.dumps(config))
     train_repr.main(_cfg(datasets[0], run, "steps=15", "resume=true"))
     assert load_checkpoint(run).step == 15

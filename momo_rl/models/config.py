@@ -73,6 +73,10 @@ class LossConfig:
     # and bf16 autocast of the B×B conditioned future encoding
     negatives_group: int = 0
     bf16: bool = False
+    # weight of preference_nce (not in the paper; 0 = off): pair i contrasted with itself under the Δ of
+    # the first preference_candidates rows of the batch
+    preference_weight: float = 0.0
+    preference_candidates: int = 16
     dual_init: float = 1e-3  # initial norm-constraint multiplier λ
     dual_lr: float = 0.0  # Adam learning rate of log λ (0: the model's learning rate, as in the paper)
     vip_gamma: float = 0.98  # VIP-SA discount
@@ -86,6 +90,10 @@ class LossConfig:
             raise ValueError(f"loss.reduction must be mean | sum, got {self.reduction!r}")
         if self.negatives_group < 0:
             raise ValueError(f"loss.negatives_group must be >= 0, got {self.negatives_group}")
+        if not self.preference_weight >= 0:
+            raise ValueError(f"loss.preference_weight must be >= 0, got {self.preference_weight}")
+        if self.preference_candidates < 1:
+            raise ValueError(f"loss.preference_candidates must be >= 1, got {self.preference_candidates}")
         if not self.dual_init > 0:
             raise ValueError(f"loss.dual_init must be > 0, got {self.dual_init}")
         if self.dual_lr < 0:

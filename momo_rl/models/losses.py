@@ -66,16 +66,40 @@ def retrieval_accuracy(logits: Tensor) -> Tensor:
 
 
 def contrastive_loss(model: Representation, anchor: Tensor, future: Tensor, delta: Tensor,
-                     convention: str = "softmax", group: int = 0, bf16: bool = False
-                     ) -> tuple[Tensor, dict[str, Tensor], Tensor]:
-    """(loss, metrics, l2) for IvI / IvI-SA / MoMo; l2 = mean of ψ² over anchors and positive futures."""
+                     convention: str = "softmax", group: int = 0, bf16: bool = False,
+                     preference_candidates: int = 0) -> tuple[Tensor, dict[str, Tensor], Tensor]:
+    """(loss, metrics, l2) for IvI / IvI-SA / MoMo; l2 = mean of ψ² over anchors and positive futures.
+    ``preference_candidates`` > 0 (MoMo) adds ``metrics["preference"]``, :func:`preference_nce`."""
     logits, psi_a, psi_f = model.contrastive_logits(anchor, future, delta, group=group, bf16=bf16)
     if convention == "ivi_code":
         loss, acc = ivi_code_info_nce(logits, model.latent_dim)
     else:
         loss, acc = info_nce(logits, convention)
     l2 = 0.5 * (psi_a.pow(2).mean() + psi_f.pow(2).mean())
-    return loss, {"accuracy": acc}, l2
+    metrics = {"accuracy": acc}
+    if preference_candidates:
+        positive = torch.diagonal(logits, dim1=-2, dim2=-1).reshape(-1)
+        metrics["preference"] = preference_nce(model, anchor, future, delta, positive, preference_candidates)
+    return loss, metrics, l2
+
+
+def preference_nce(model: MoMoRepresentation, anchor: Tensor, future: Tensor, delta: Tensor, positive: Tensor,
+                   candidates: int = 16) -> Tensor:
+    """Which preference explains pair i (an addition to the paper, ``loss.preference_weight``):
+
+        −log S^{Δi}_ii / (S^{Δi}_ii + Σ_{c ≠ i} S^{Δc}_ii),  c over the batch's first ``candidates`` rows,
+
+    the mean over anchors. The B×B InfoNCE contrasts pair i with other *futures*, nearly all far from s_i,
+    so it is lowered mostly by Δ-free geometry; here the same (s_i, s⁺_i) competes with itself under other
+    batch rows' preferences, so a transition that only risk-tolerant trajectories make (the short risky
+    passage) must score lower under a cautious Δ. Candidates are Δ labels of other sampled pairs, drawn from
+    the data's marginal over Δ like the futures of the B×B term; ``positive`` [B] is log S^{Δi}_ii (the
+    B×B logits' diagonal)."""
+    P = model.preference_logits(anchor, future, delta, candidates)  # [B, C]
+    B, C = P.shape
+    own = torch.arange(B, device=P.device).unsqueeze(1) == torch.arange(C, device=P.device)  # c = i
+    logits = torch.cat([positive.unsqueeze(1), P.masked_fill(own, -math.inf)], dim=1)
+    return (torch.logsumexp(logits, dim=1) - positive).mean()
 
 
 def conditioned_info_nce_reference(model: MoMoRepresentation, anchor: Tensor, future: Tensor, delta: Tensor,

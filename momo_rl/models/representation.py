@@ -273,6 +273,19 @@ class MoMoRepresentation(Representation):
         psi_f = torch.diagonal(psi_pair, dim1=1, dim2=2).transpose(1, 2).reshape(-1, self.latent_dim)
         return logits, psi_a, psi_f
 
+    def preference_logits(self, anchor: Tensor, future: Tensor, delta: Tensor, candidates: int) -> Tensor:
+        """P[i, c] = −½‖A_{Δc} ψ_{Δc}(s_i) − ψ_{Δc}(s⁺_i)‖² [B, C]: pair i's logit under the preference of
+        batch row c < C = min(candidates, B): the alternatives of ``losses.preference_nce``.
+        One [2, C, B, width] trunk pass (anchors and futures under the C preferences)."""
+        anchor, future = self._check_obs(anchor), self._check_obs(future)
+        e = self.embedding(self._delta_for(anchor, delta)[:candidates])
+        scales, shifts = self.film(e)  # each [C, width]
+        A = self.lowrank(e)  # [C, d, d]
+        h = torch.stack([self.encoder.input(anchor), self.encoder.input(future)]).unsqueeze(1)  # [2, 1, B, w]
+        psi = self.encoder.trunk(h, [s.unsqueeze(1) for s in scales], [s.unsqueeze(1) for s in shifts])
+        phi = psi[0] @ A.mT  # [C, B, d]: A_{Δc} ψ_{Δc}(s_i)
+        return -0.5 * (phi - psi[1]).square().sum(-1).T
+
 
 class VIPSARepresentation(Representation):
     """VIP-SA: a residual MLP on [s; Δ] trained with the VIP loss; plans by latent interpolation."""
