@@ -39,12 +39,21 @@ def _f(v: float | None) -> str:
 
 
 def elapsed_by_step(run: Path) -> dict[int, float]:
-    """Training seconds at each logged step (``metrics.csv``); empty when the run has no log."""
+    """Training seconds at each logged step (``metrics.csv``), summed over resumes (each restarts its clock
+    at 0); empty when the run has no log."""
     log = run / "metrics.csv"
     if not log.is_file():
         return {}
+    out, offset, last = {}, 0.0, 0.0
     with log.open() as f:
-        return {int(r["step"]): float(r["elapsed_s"]) for r in csv.DictReader(f) if r.get("elapsed_s")}
+        for r in csv.DictReader(f):
+            if not r.get("elapsed_s"):
+                continue
+            t = float(r["elapsed_s"])
+            if t < last:  # a resumed segment
+                offset += last
+            out[int(r["step"])], last = offset + t, t
+    return out
 
 
 def evaluate_checkpoint(ckpt: Path, out: Path, method: str, dataset: str, extra: Sequence[str]) -> Path:
@@ -69,7 +78,8 @@ def curve_points(run: Path, eval_root: Path, method: str, dataset: str, extra: S
             continue
         done = evaluate_checkpoint(ckpt, eval_root / f"step_{step}", method, dataset, extra)
         row = variant_row(done, method)
-        points.append({"step": step, "train_elapsed_s": elapsed.get(step), **row})
+        logged = [s for s in elapsed if s <= step]  # a stopped run's last checkpoint falls between log rows
+        points.append({"step": step, "train_elapsed_s": elapsed[max(logged)] if logged else None, **row})
         print(f"step {step}: path-CVaR rho {_f(row['path_cvar_rho'])}, route change "
               f"{_f(row['route_change_frac'])}, safe at 0 {_f((row['safe_route_frac'] or {}).get('0'))}")
     return points

@@ -358,7 +358,8 @@ def test_learning_curve_evaluates_each_kept_checkpoint_once(workspace, tmp_path,
     for step in steps:
         checkpoint_path(run, step).parent.mkdir(parents=True, exist_ok=True)
         checkpoint_path(run, step).write_bytes(Path(workspace["momo"]).read_bytes())
-    (run / "metrics.csv").write_text("step,loss,elapsed_s\n100,1.0,5.0\n200,0.9,10.5\n")
+    # the second row was logged after a resume: its clock restarted
+    (run / "metrics.csv").write_text("step,loss,elapsed_s\n100,1.0,5.0\n200,0.9,3.5\n")
     out = tmp_path / "curves.json"
     out.write_text(json.dumps({MAP: {"kept": {"points": []}}}))
     argv = ["--run", str(run), "--name", "tiny", "--dataset", str(workspace["data"]), "--out", str(out),
@@ -368,7 +369,7 @@ def test_learning_curve_evaluates_each_kept_checkpoint_once(workspace, tmp_path,
     assert "kept" in written  # other curves of the map are kept
     points = written["tiny"]["points"]
     assert [p["step"] for p in points] == list(steps)
-    assert [p["train_elapsed_s"] for p in points] == [5.0, 10.5]
+    assert [p["train_elapsed_s"] for p in points] == [5.0, 8.5]
     assert all(0 <= p["route_change_frac"] <= 1 and p["checkpoints"][0].endswith(f"step_{p['step']:09d}.pt")
                for p in points)
     assert written["tiny"]["evaluate_args"][:2] == ["--delta", "0,1"]
