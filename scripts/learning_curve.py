@@ -20,6 +20,7 @@ import csv
 import json
 import sys
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,8 +31,27 @@ sys.path.insert(0, str(REPO_ROOT / "scripts"))
 from ablation_table import variant_row  # noqa: E402
 
 from momo_rl.checkpoint import list_checkpoints  # noqa: E402
+from momo_rl.config import flag_parser, parse_command_line  # noqa: E402
 from momo_rl.evaluation import cli as evaluate_cli  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
+
+
+@dataclass
+class LearningCurveConfig:
+    run: str = ""  # train_repr run directory (kept step_*.pt checkpoints)
+    name: str = ""  # the curve's name, e.g. momo_s0 or pref_w1_s0
+    dataset: str = ""
+    method: str = "momo"
+    eval_root: str = ""  # evaluate outputs (default: <run>/eval)
+    out: str = "results/point/learning_curves.json"
+
+    def validate(self) -> None:
+        if not (self.run and self.name and self.dataset):
+            raise ValueError("--run, --name and --dataset are required")
+        if not Path(self.run).is_dir():
+            raise ValueError(f"--run {self.run} is not a directory")
+        if not (Path(self.dataset) / "meta.json").is_file():
+            raise ValueError(f"--dataset {self.dataset} has no meta.json (not a generated dataset)")
 
 
 def _f(v: float | None) -> str:
@@ -116,33 +136,24 @@ def plot(points: list[dict[str, Any]], title: str, path: Path) -> None:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    import argparse
-
     argv = list(sys.argv[1:] if argv is None else argv)
-    extra = argv[argv.index("--") + 1:] if "--" in argv else []
-    own = argv[:argv.index("--")] if "--" in argv else argv
-    parser = argparse.ArgumentParser(prog="learning_curve.py", description=__doc__.split("\n\n")[0])
-    parser.add_argument("--run", required=True, help="train_repr run directory (kept step_*.pt checkpoints)")
-    parser.add_argument("--name", required=True, help="the curve's name, e.g. momo_s0 or loss_sum_s0")
-    parser.add_argument("--dataset", required=True)
-    parser.add_argument("--method", default="momo")
-    parser.add_argument("--eval-root", help="evaluate outputs (default: <run>/eval)")
-    parser.add_argument("--out", default="results/point/learning_curves.json")
-    args = parser.parse_args(own)
-    run = Path(args.run)
-    if not run.is_dir():
-        parser.error(f"--run {run} is not a directory")
-    meta = json.loads((Path(args.dataset) / "meta.json").read_text())
-    map_name = meta["map"]
-    points = curve_points(run, Path(args.eval_root or run / "eval"), args.method, args.dataset, extra)
-    out = Path(args.out)
+    cut = argv.index("--") if "--" in argv else len(argv)
+    own, extra = argv[:cut], argv[cut + 1:]  # after "--": evaluate's own arguments
+    parser = flag_parser(LearningCurveConfig, __doc__, prog="learning_curve.py")
+    for flag in ("--run", "--name", "--dataset", "--method", "--eval-root", "--out"):
+        parser.add_argument(flag)
+    cfg = parse_command_line(LearningCurveConfig, parser, own, lambda f: dict(vars(f)), "learning_curve")
+    run = Path(cfg.run)
+    map_name = json.loads((Path(cfg.dataset) / "meta.json").read_text())["map"]
+    points = curve_points(run, Path(cfg.eval_root or run / "eval"), cfg.method, cfg.dataset, extra)
+    out = Path(cfg.out)
     merged = json.loads(out.read_text()) if out.is_file() else {}
-    merged.setdefault(map_name, {})[args.name] = {
+    merged.setdefault(map_name, {})[cfg.name] = {
         "command": "python scripts/learning_curve.py " + " ".join(argv), "run": str(run),
         "evaluate_args": extra, "points": points}
     atomic_write_json(out, merged)
-    figure = out.with_name(f"{out.stem}_{map_name}_{args.name}.png")
-    plot(points, f"{map_name}: {args.name}", figure)
+    figure = out.with_name(f"{out.stem}_{map_name}_{cfg.name}.png")
+    plot(points, f"{map_name}: {cfg.name}", figure)
     print(f"wrote {out} and {figure}")
     return 0
 
