@@ -7,10 +7,10 @@
 
 Each ``NAME=DIR`` is an ``evaluate`` output directory (its ``metrics.json``); the row is MoMo's entry of
 ``momo_rl.evaluation.behaviour`` (path-CVaR ρ of the seed-averaged curve with its CI, each seed's ρ, route
-change, safe-route share at Δ = 0 / 1, legs through obstacles, SSE / IvI, waypoint ρ and ΔC) plus the
-evaluation's own command line and decoding options, so every number names what produced it. The table is
-merged into ``--out`` under ``<name>/<map>`` as ``{"command", "variants": {NAME: row}}`` (other tables and
-maps are kept) and printed as markdown.
+change, safe- and risky-route shares at Δ = 0 / 1, legs through obstacles, SSE / IvI, waypoint ρ and ΔC)
+plus the evaluation's own command line and decoding options, so every number names what produced it. The
+table is merged into ``--out`` under ``<name>/<map>`` as ``{"command", "variants": {NAME: row}}`` (other
+tables and maps are kept) and printed as markdown.
 """
 
 from __future__ import annotations

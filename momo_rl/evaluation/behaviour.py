@@ -74,19 +74,25 @@ def _seed_entry(s: Mapping[str, Any]) -> dict[str, Any]:
         "path_delta_c": s.get("path_delta_c"),
         "waypoint_rho": s.get("spearman_rho"),
         "route_change_frac": s.get("route_change_frac"),
-        "safe_route_frac": None
-        if not s.get("routes")
-        else {k: v for k, v in s["routes"]["safe_route_frac"].items() if k in ("0", "1")},
+        "safe_route_frac": _at_ends(s["routes"]["safe_route_frac"]) if s.get("routes") else None,
     }
+
+
+def _route_share_by_delta(m: Mapping[str, Any], label: str) -> dict[str, float] | None:
+    """The share of route queries on route ``label`` (``safe_route_frac`` ...) per Δ, averaged over the
+    training seeds like route_change_frac; None where the env has no route families."""
+    shares = [s["routes"][label] for s in m["seeds"] if s.get("routes")]
+    return {d: float(np.mean([r[d] for r in shares])) for d in shares[0]} if shares else None
+
+
+def _at_ends(by_delta: dict[str, float] | None) -> dict[str, float] | None:
+    return None if by_delta is None else {k: by_delta[k] for k in by_delta if k in ("0", "1")}
 
 
 def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: str) -> dict[str, Any]:
     """One method's row of behaviour.json from its metrics.json entry (``closed``: the file's closed loop)."""
     averaged = m["seed_averaged"]
-    routes = [s["routes"]["safe_route_frac"] for s in m["seeds"] if s.get("routes")]
-    # the share on the safe route per Δ, averaged over the training seeds like route_change_frac
-    safe = {d: float(np.mean([r[d] for r in routes])) for d in routes[0]} if routes else None
-    risky = [s["routes"]["risky_route_frac"] for s in m["seeds"] if s.get("routes")]
+    safe = _route_share_by_delta(m, "safe_route_frac")
     return {
         "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
         "path_cvar_rho_ci": averaged["path_cvar"].get("spearman_rho_ci"),  # bootstrap over queries
@@ -98,11 +104,10 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
         "sse_ratio": m["summary"].get("sse_ratio"),
         **collision_fractions(m),
         "route_change_frac": m["summary"].get("route_change_frac"),
-        "safe_route_frac": None if safe is None else {k: safe[k] for k in safe if k in ("0", "1")},
+        "safe_route_frac": _at_ends(safe),
         "safe_route_frac_by_delta": safe,
         # the short risky passage's share at Δ = 0 / 1 (the route maps' bar asks for it at Δ = 1)
-        "risky_route_frac": None if not risky
-        else {d: float(np.mean([r[d] for r in risky])) for d in ("0", "1")},
+        "risky_route_frac": _at_ends(_route_share_by_delta(m, "risky_route_frac")),
         "seeds": [_seed_entry(s) for s in m["seeds"]],
         "closed_loop": closed_loop_entry(closed, name),
     }
