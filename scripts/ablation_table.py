@@ -78,14 +78,16 @@ def _pct(v: Any) -> str:
 
 
 def markdown(table: dict[str, dict[str, Any]]) -> str:
-    lines = ["| variant | path-CVaR ρ [CI] | per seed | route change | safe route Δ = 0 / 1 | legs through "
-             "obstacles | SSE / IvI | waypoint ρ |", "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    lines = ["| variant | path-CVaR ρ [CI] | per seed | route change | safe route Δ = 0 / 1 | risky route "
+             "Δ = 0 / 1 | legs through obstacles | SSE / IvI | waypoint ρ |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in table.items():
         lo, hi = r["path_cvar_rho_ci"] or (None, None)
-        safe = r["safe_route_frac"] or {}
+        safe, risky = r["safe_route_frac"] or {}, r.get("risky_route_frac") or {}
         seeds = " / ".join(_f(x) for x in r["seeds_path_cvar_rho"])
         lines.append(f"| {name} | {_f(r['path_cvar_rho'])} [{_f(lo)}, {_f(hi)}] | {seeds} | "
                      f"{_pct(r['route_change_frac'])} | {_pct(safe.get('0'))} / {_pct(safe.get('1'))} | "
+                     f"{_pct(risky.get('0'))} / {_pct(risky.get('1'))} | "
                      f"{100 * r['leg_collision_frac']:.1f} % | {_f(r['sse_ratio'])} | "
                      f"{_f(r['waypoint_rho'])} |")
     return "\n".join(lines)

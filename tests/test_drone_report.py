@@ -184,7 +184,8 @@ def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
     rows = written["decoding"]["drone"]["variants"]
     assert (rows["vit"]["decode"], rows["vit"]["knn"], rows["exact"]["decode"]) == ("viterbi", 16, "exact")
     assert rows["exact"]["path_cvar_rho"] == 0.9 and rows["exact"]["seeds_path_cvar_rho"] == [0.9, 0.9]
-    assert "| vit | 0.90" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "| vit | 0.90" in printed and "| risky route Δ = 0 / 1 |" in printed
     with pytest.raises(SystemExit):
         table.main(["--name", "d", "--map", "m", "--variants", f"x={tmp_path / 'missing'}",
                     "--out", str(out)])
