@@ -25,7 +25,7 @@ from typing import Any
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
-from momo_rl.config import flag_parser, parse_command_line  # noqa: E402
+from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.evaluation.behaviour import behaviour_from_metrics  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
@@ -100,7 +100,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--variants", nargs="+")
     parser.add_argument("--method")
     parser.add_argument("--out")
-    cfg = parse_command_line(AblationTableConfig, parser, argv, lambda f: dict(vars(f)), "ablation_table")
+    cfg = parse_command_line(AblationTableConfig, parser, argv, list_flags(), "ablation_table")
     table = {v.split("=", 1)[0]: variant_row(Path(v.split("=", 1)[1]), cfg.method) for v in cfg.variants}
     out = Path(cfg.out)
     merged = json.loads(out.read_text()) if out.is_file() else {}

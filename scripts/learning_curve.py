@@ -31,7 +31,7 @@ sys.path.insert(0, str(REPO_ROOT / "scripts"))
 from ablation_table import variant_row  # noqa: E402
 
 from momo_rl.checkpoint import list_checkpoints  # noqa: E402
-from momo_rl.config import flag_parser, parse_command_line  # noqa: E402
+from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.evaluation import cli as evaluate_cli  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 
@@ -142,7 +142,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = flag_parser(LearningCurveConfig, __doc__, prog="learning_curve.py")
     for flag in ("--run", "--name", "--dataset", "--method", "--eval-root", "--out"):
         parser.add_argument(flag)
-    cfg = parse_command_line(LearningCurveConfig, parser, own, lambda f: dict(vars(f)), "learning_curve")
+    cfg = parse_command_line(LearningCurveConfig, parser, own, list_flags(), "learning_curve")
     run = Path(cfg.run)
     map_name = json.loads((Path(cfg.dataset) / "meta.json").read_text())["map"]
     points = curve_points(run, Path(cfg.eval_root or run / "eval"), cfg.method, cfg.dataset, extra)
