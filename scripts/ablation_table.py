@@ -83,7 +83,7 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
              "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     for name, r in table.items():
         lo, hi = r["path_cvar_rho_ci"] or (None, None)
-        safe, risky = r["safe_route_frac"] or {}, r.get("risky_route_frac") or {}
+        safe, risky = r["safe_route_frac"] or {}, r["risky_route_frac"] or {}
         seeds = " / ".join(_f(x) for x in r["seeds_path_cvar_rho"])
         lines.append(f"| {name} | {_f(r['path_cvar_rho'])} [{_f(lo)}, {_f(hi)}] | {seeds} | "
                      f"{_pct(r['route_change_frac'])} | {_pct(safe.get('0'))} / {_pct(safe.get('1'))} | "
