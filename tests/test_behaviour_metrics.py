@@ -9,7 +9,13 @@ import torch
 from momo_rl.envs.maps import load_map
 from momo_rl.evaluation.metrics import plan_costs
 from momo_rl.evaluation.paths import map_geometry, path_metrics, resample
-from momo_rl.evaluation.routes import classify, load_routes, route_summary, sample_route_queries
+from momo_rl.evaluation.routes import (
+    classify,
+    load_routes,
+    route_demonstrations,
+    route_summary,
+    sample_route_queries,
+)
 from momo_rl.planning.execution import (
     AsDecoded,
     DeltaMatchedRepair,
@@ -71,6 +77,28 @@ def test_route_classification(wall):
     labels = np.array([["safe", "risky"], ["safe", "safe"]])
     s = route_summary(labels, [0.0, 1.0])
     assert s["route_change_frac"] == 0.5 and s["safe_route_frac"] == {"0": 1.0, "1": 0.5}
+
+
+def test_route_demonstrations_count_start_to_goal_trajectories_by_delta():
+    (family,) = load_routes("two_routes")
+    start, goal = [0.25, 2.0], [0.25, -2.5]  # inside the boxes (their edges are open)
+    trajectories = [
+        ([start, [0.25, 1.0], goal], 0.9),  # through the gap: risky, high Δ
+        ([start, [-3.25, 0.6], [-3.25, -0.6], goal], 0.1),  # round the left opening: safe, low Δ
+        ([goal, [0.25, 1.0], start], 0.1),  # goal box first: the reverse task, not a demonstration
+        ([start, [2.0, 2.0]], 0.5),  # never reaches the goal box
+    ]
+    positions = np.concatenate([np.asarray(t, dtype=float) for t, _ in trajectories])
+    lengths = np.array([len(t) for t, _ in trajectories])
+    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    delta = np.array([d for _, d in trajectories])
+    rows = route_demonstrations(positions, starts, lengths, delta, family, bins=2)
+    assert [r["delta"] for r in rows] == [[0.0, 0.5], [0.5, 1.0]]
+    assert [r["trajectories"] for r in rows] == [2, 2]  # Δ = 0.5 falls in the upper bin
+    assert (rows[0]["demonstrations"], rows[0]["safe"], rows[0]["risky"]) == (1, 1, 0)
+    assert (rows[1]["demonstrations"], rows[1]["risky"], rows[1]["safe"]) == (1, 1, 0)
+    with pytest.raises(ValueError, match="one entry per trajectory"):
+        route_demonstrations(positions, starts, lengths[:2], delta, family)
 
 
 def _plans_through_the_wall(wall):

@@ -182,3 +182,46 @@ def route_summary(labels: np.ndarray, deltas: list[float]) -> dict[str, Any]:
         },
         "safe_to_risky_frac": float(((labels[:, lo] == "safe") & (labels[:, hi] == "risky")).mean()),
     }
+
+
+def _in_box(points: np.ndarray, box: tuple[float, float, float, float]) -> np.ndarray:
+    x, y = points[..., 0], points[..., 1]
+    return (x > box[0]) & (x < box[2]) & (y > box[1]) & (y < box[3])
+
+
+def route_demonstrations(positions: Any, starts: Any, lengths: Any, delta: Any, family: RouteFamily,
+                         bins: int = 5) -> list[dict[str, Any]]:
+    """How often a dataset demonstrates a route family, by the trajectories' Δ labels.
+
+    A trajectory demonstrates the family when it enters the start box and later the goal box; its route
+    is :func:`classify` of the stretch from its first start-box step to its last goal-box step. ``positions``
+    [N, 2] are the steps' planning positions, ``starts`` / ``lengths`` [E] each trajectory's rows, ``delta``
+    [E] its label. Returns one row per Δ bin (``bins`` equal bins of [0, 1], the last one closed):
+    ``{"delta": [lo, hi], "trajectories", "demonstrations", "risky", "safe", "other"}``. A planner that
+    only reproduces demonstrated behaviour can reach a route at a Δ only where this count is not zero;
+    anything else it must stitch from pieces of other trajectories.
+    """
+    p = np.asarray(positions, dtype=np.float64)[:, :2]
+    starts, lengths = np.asarray(starts, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1)
+    if not (starts.shape == lengths.shape == delta.shape):
+        raise ValueError(f"starts, lengths and delta need one entry per trajectory, got shapes "
+                         f"{starts.shape}, {lengths.shape}, {delta.shape}")
+    if bins < 1:
+        raise ValueError(f"bins must be >= 1, got {bins}")
+    in_start, in_goal = _in_box(p, family.start_box), _in_box(p, family.goal_box)
+    label = np.full(len(starts), "", dtype=object)
+    for t, (s, n) in enumerate(zip(starts, lengths)):
+        first = np.flatnonzero(in_start[s : s + n])
+        last = np.flatnonzero(in_goal[s : s + n])
+        if first.size and last.size and first[0] < last[-1]:
+            label[t] = classify(p[s + first[0] : s + last[-1] + 1][None], family)[0]
+    which = np.minimum((delta * bins).astype(np.int64), bins - 1)
+    rows = []
+    for b in range(bins):
+        mine = label[which == b]
+        row = {"delta": [b / bins, (b + 1) / bins], "trajectories": int(mine.size),
+               "demonstrations": int((mine != "").sum())}
+        row.update({name: int((mine == name).sum()) for name in LABELS})
+        rows.append(row)
+    return rows
