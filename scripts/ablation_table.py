@@ -65,7 +65,8 @@ def variant_row(eval_dir: Path, method: str) -> dict[str, Any]:
         "checkpoints": [s["checkpoint"] for s in row["seeds"]],
         "decode": protocol.get("decode", "exact"), "knn": protocol.get("knn"),
         "viterbi_weight": protocol.get("viterbi_weight", 0.0), "queries": protocol.get("queries"),
-        "eval_dir": str(eval_dir),
+        "routes": (protocol.get("config") or {}).get("routes"), "eval_dir": str(eval_dir),
+        "closed_loop": row.get("closed_loop") or {},
     }
 
 
@@ -90,7 +91,25 @@ def markdown(table: dict[str, dict[str, Any]]) -> str:
                      f"{_pct(risky.get('0'))} / {_pct(risky.get('1'))} | "
                      f"{100 * r['leg_collision_frac']:.1f} % | {_f(r['sse_ratio'])} | "
                      f"{_f(r['waypoint_rho'])} |")
-    return "\n".join(lines)
+    return "\n".join(lines + closed_loop_markdown(table))
+
+
+CLOSED_HEADER = ("| variant | tracker / layer | ρ(Δ, CVaR) | min success | ρ(Δ, steps) | "
+                 "executed safe Δ = 0 / risky Δ = 1 | executed route change | fixed-plan ρ |")
+
+
+def closed_loop_markdown(table: dict[str, dict[str, Any]]) -> list[str]:
+    """The closed-loop rows (tracker × layer) of the variants evaluated with ``--closed-loop``; [] if none."""
+    closed = [(name, tracker, layer, c) for name, r in table.items()
+              for tracker, layers in r.get("closed_loop", {}).items() for layer, c in layers.items()]
+    lines = ["", CLOSED_HEADER, "|---|---|---:|---:|---:|---:|---:|---:|"] if closed else []
+    for name, tracker, layer, c in closed:
+        safe, risky = c.get("executed_safe_route_frac") or {}, c.get("executed_risky_route_frac") or {}
+        lines.append(f"| {name} | {tracker} / {layer} | {_f(c.get('spearman_delta_cvar'))} | "
+                     f"{_f(c.get('min_success'))} | {_f(c.get('spearman_delta_steps'))} | "
+                     f"{_pct(safe.get('0'))} / {_pct(risky.get('1'))} | "
+                     f"{_pct(c.get('executed_route_change_frac'))} | {_f(c.get('control_fixed_plan_rho'))} |")
+    return lines
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -171,6 +171,9 @@ def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
     for name, decode in (("exact", "exact"), ("vit", "viterbi")):
         metrics = synthetic_metrics()
         metrics["protocol"] |= {"decode": decode, "knn": 16 if decode == "viterbi" else 1}
+        metrics["closed_loop"]["methods"]["momo"]["geometric"][LAYERS[0]]["routes"] = {
+            "safe_route_frac": {"0": 0.8, "1": 0.1}, "risky_route_frac": {"0": 0.1, "1": 0.9},
+            "route_change_frac": 0.7}
         (tmp_path / name).mkdir()
         (tmp_path / name / "metrics.json").write_text(json.dumps(metrics))
     out = tmp_path / "ablations.json"
@@ -186,6 +189,9 @@ def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
     assert rows["exact"]["path_cvar_rho"] == 0.9 and rows["exact"]["seeds_path_cvar_rho"] == [0.9, 0.9]
     printed = capsys.readouterr().out
     assert "| vit | 0.90" in printed and "| risky route Δ = 0 / 1 |" in printed
+    executed = rows["exact"]["closed_loop"]["geometric"][LAYERS[0]]
+    assert executed["executed_risky_route_frac"] == {"0": 0.1, "1": 0.9}
+    assert f"| exact | geometric / {LAYERS[0]} | 0.50 | 0.50 | 0.50 | 80 % / 90 % | 70 % | 0.50 |" in printed
     with pytest.raises(SystemExit):
         table.main(["--name", "d", "--map", "m", "--variants", f"x={tmp_path / 'missing'}",
                     "--out", str(out)])

@@ -45,7 +45,11 @@ def closed_loop_entry(closed: Mapping[str, Any] | None, method: str) -> dict[str
         for layer, row in per_layer.items():
             out[tracker][layer] = {k: row.get(k) for k in CLOSED_LOOP_KEYS}
             if row.get("routes"):
-                out[tracker][layer]["executed_safe_route_frac"] = row["routes"]["safe_route_frac"]
+                routes = row["routes"]
+                out[tracker][layer]["executed_safe_route_frac"] = routes["safe_route_frac"]
+                if "risky_route_frac" in routes:  # evaluations before it was stored lack it
+                    out[tracker][layer]["executed_risky_route_frac"] = routes["risky_route_frac"]
+                    out[tracker][layer]["executed_route_change_frac"] = routes["route_change_frac"]
     return out
 
 
