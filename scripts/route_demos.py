@@ -9,7 +9,8 @@ For each route family (``configs/routes/<map>.yaml`` or ``--routes``) two things
 * ``by_delta``: the training trajectories that go from the family's start box to its goal box, per Δ bin,
   and which passage they take (``momo_rl.evaluation.routes.route_demonstrations``);
 * ``collector``: the route the collection's own grid Q-iteration takes on the family's route queries at
-  each of the dataset's risk weights (``policies.grid_planner``, the weights of its ``meta.json``).
+  each of the dataset's risk weights (``policies.grid_planner``, the weights of its ``meta.json``, or
+  ``--weights``).
 
 A family whose safe route is never demonstrated asks the planner to stitch a detour that no trajectory
 shows; the evaluation's route bars read differently there. The result is merged into ``--out`` under
@@ -21,7 +22,7 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -52,6 +53,7 @@ class RouteDemosConfig:
     routes: str = ""  # route YAML (default: the dataset's map's configs/routes/<map>.yaml)
     bins: int = 5  # equal Δ bins of [0, 1]
     seed: int = 0  # route queries' seed (the evaluation's default)
+    weights: list[float] = field(default_factory=list)  # collector risk weights (default: the dataset's)
     out: str = ""  # JSON to merge the result into (default: print only)
 
     def validate(self) -> None:
@@ -84,7 +86,7 @@ def collector_routes(grid_map: Any, family: RouteFamily, weights: Sequence[float
 def family_report(ds: Any, grid_map: Any, family: RouteFamily, cfg: RouteDemosConfig) -> dict[str, Any]:
     rows = route_demonstrations(ds.td["observation"].numpy(), ds.traj["start"].numpy(),
                                 ds.traj["length"].numpy(), ds.traj["delta"].numpy(), family, cfg.bins)
-    weights = ds.meta.get("risk_weights") or []
+    weights = cfg.weights or ds.meta.get("risk_weights") or []
     collector = collector_routes(grid_map, family, weights, cfg.seed) if weights else {}
     return {"by_delta": rows, "collector": collector}
 
@@ -106,6 +108,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.add_argument(flag)
     parser.add_argument("--bins", type=int)
     parser.add_argument("--seed", type=int)
+    parser.add_argument("--weights", type=float, nargs="+", help="collector risk weights to try")
     cfg = parse_command_line(RouteDemosConfig, parser, argv, list_flags(), "route_demos")
     ds = load_dataset(cfg.dataset, split="train", verify=False)
     grid_map = load_map(ds.meta["map"])

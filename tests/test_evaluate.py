@@ -380,3 +380,22 @@ def test_learning_curve_evaluates_each_kept_checkpoint_once(workspace, tmp_path,
     assert (run / "eval" / "step_100" / "metrics.json").stat().st_mtime_ns == first
     with pytest.raises(SystemExit):
         curve.main(["--run", str(tmp_path / "missing"), "--name", "x", "--dataset", str(workspace["data"])])
+
+
+def test_route_demos_counts_every_training_trajectory_and_the_collectors_routes(workspace, tmp_path, capsys):
+    from momo_rl.runs import load_script
+
+    demos = load_script("scripts/route_demos.py")
+    out = tmp_path / "route_demos.json"
+    out.write_text(json.dumps({"contour": {"kept": True}}))
+    argv = ["--dataset", str(workspace["data"]), "--weights", "0", "4", "--out", str(out)]
+    assert demos.main(argv) == 0
+    written = json.loads(out.read_text())
+    assert written["contour"] == {"kept": True}
+    report = written[MAP][MAP]["families"]["top_gap"]
+    rows = report["by_delta"]
+    assert sum(r["trajectories"] for r in rows) == load_dataset(workspace["data"], "train").num_trajectories
+    assert all(r["demonstrations"] == r["risky"] + r["safe"] + r["other"] <= r["trajectories"] for r in rows)
+    assert set(report["collector"]) == {"0", "4"}
+    assert all(sum(shares.values()) == pytest.approx(1.0) for shares in report["collector"].values())
+    assert "collector at risk weight 4" in capsys.readouterr().out
