@@ -10,6 +10,7 @@ from momo_rl.envs.maps import load_map
 from momo_rl.evaluation.metrics import plan_costs
 from momo_rl.evaluation.paths import map_geometry, path_metrics, resample
 from momo_rl.evaluation.routes import (
+    ROUTE_DIR,
     classify,
     load_routes,
     route_demonstrations,
@@ -141,3 +142,13 @@ def test_delta_matched_repair_is_caught_reading_the_preference(wall):
     layer = DeltaMatchedRepair(demos, wall)
     assert layer.reads_preference
     assert not check_preference_agnostic(layer, start, waypoints, goal)
+
+
+@pytest.mark.parametrize("path", sorted(ROUTE_DIR.glob("*.yaml")), ids=lambda p: p.stem)
+def test_every_route_file_loads_and_draws_its_queries_on_its_map(path):
+    grid_map = load_map(path.stem.removesuffix("_demonstrated"))  # <map>.yaml or <map>_demonstrated.yaml
+    families = load_routes(path)
+    assert families and all(len(f.risky) and len(f.safe) for f in families)
+    queries = sample_route_queries(families, map_geometry(grid_map).clearance, seed=0)
+    assert len(queries) == sum(f.queries for f in families)
+    assert grid_map.is_free(queries.start).all() and grid_map.is_free(queries.goal).all()
