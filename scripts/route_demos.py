@@ -34,7 +34,7 @@ sys.path.insert(0, str(REPO_ROOT))
 from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
 from momo_rl.envs.maps import load_map  # noqa: E402
-from momo_rl.evaluation.paths import map_geometry  # noqa: E402
+from momo_rl.evaluation.paths import map_geometry, polylines  # noqa: E402
 from momo_rl.evaluation.routes import (  # noqa: E402
     LABELS,
     RouteFamily,
@@ -63,31 +63,30 @@ class RouteDemosConfig:
             raise ValueError(f"--bins must be >= 1, got {self.bins}")
 
 
-def collector_routes(grid_map: Any, family: RouteFamily, weights: Sequence[float], seed: int
-                     ) -> dict[str, dict[str, float]]:
+def collector_routes(planner: GridPlanner, family: RouteFamily, seed: int) -> dict[str, dict[str, float]]:
     """Route shares of the collection's greedy Q-iteration paths on the family's queries, per risk weight."""
+    grid_map = planner.grid_map
     queries = sample_route_queries([family], map_geometry(grid_map).clearance, seed=seed)
-    planner = GridPlanner(grid_map, list(weights))
     centres = grid_map.cell_centers()
     start = np.asarray(grid_map.xy_to_cell(queries.start))
     goal = np.asarray(grid_map.xy_to_cell(queries.goal))
     rng = np.random.default_rng(seed)
     out = {}
-    for level, weight in enumerate(weights):
+    for level, weight in enumerate(planner.risk_weights):
         cells = planner.paths(start, goal, np.full(len(start), level), rng)
-        lines = [np.concatenate([queries.start[i : i + 1], centres[c[:, 0], c[:, 1]],
-                                 queries.goal[i : i + 1]]) for i, c in enumerate(cells)]
+        lines = [polylines(queries.start[i], centres[c[:, 0], c[:, 1]], queries.goal[i])
+                 for i, c in enumerate(cells)]
         # a cell centre on a gate line is not a proper crossing: nudge the polyline off it
         labels = np.array([classify(line[None] + 1e-6, family)[0] for line in lines])
         out[f"{weight:g}"] = {name: float((labels == name).mean()) for name in LABELS}
     return out
 
 
-def family_report(ds: Any, grid_map: Any, family: RouteFamily, cfg: RouteDemosConfig) -> dict[str, Any]:
+def family_report(ds: Any, planner: GridPlanner | None, family: RouteFamily, cfg: RouteDemosConfig
+                  ) -> dict[str, Any]:
     rows = route_demonstrations(ds.td["observation"].numpy(), ds.traj["start"].numpy(),
                                 ds.traj["length"].numpy(), ds.traj["delta"].numpy(), family, cfg.bins)
-    weights = cfg.weights or ds.meta.get("risk_weights") or []
-    collector = collector_routes(grid_map, family, weights, cfg.seed) if weights else {}
+    collector = collector_routes(planner, family, cfg.seed) if planner is not None else {}
     return {"by_delta": rows, "collector": collector}
 
 
@@ -116,7 +115,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     families = load_routes(routes)
     if not families:
         raise SystemExit(f"route_demos: no route families for {routes!r} (configs/routes/)")
-    result = {f.name: family_report(ds, grid_map, f, cfg) for f in families}
+    weights = cfg.weights or ds.meta.get("risk_weights") or []
+    planner = GridPlanner(grid_map, weights) if weights else None  # Q-iteration once, for every family
+    result = {f.name: family_report(ds, planner, f, cfg) for f in families}
     for name, report in result.items():
         print_report(name, report)
     if cfg.out:

@@ -201,7 +201,7 @@ def route_demonstrations(positions: Any, starts: Any, lengths: Any, delta: Any, 
     only reproduces demonstrated behaviour can reach a route at a Δ only where this count is not zero;
     anything else it must stitch from pieces of other trajectories.
     """
-    p = np.asarray(positions, dtype=np.float64)[:, :2]
+    p = np.asarray(np.asarray(positions)[:, :2], dtype=np.float64)  # slice first: N may be millions
     starts, lengths = np.asarray(starts, dtype=np.int64), np.asarray(lengths, dtype=np.int64)
     delta = np.asarray(delta, dtype=np.float64).reshape(-1)
     if not (starts.shape == lengths.shape == delta.shape):
