@@ -82,6 +82,45 @@ def atomic_write_json(path: str | Path, obj: Any) -> Path:
     return atomic_write_bytes(path, (json.dumps(obj, indent=2, sort_keys=True) + "\n").encode())
 
 
+def read_json_to_merge(path: str | Path) -> dict[str, Any]:
+    """The JSON object a script merges its entry into before it rewrites ``path`` ({} when there is none).
+
+    Read before any work, so a file that is not a JSON object is refused at once, and left as it was."""
+    path = Path(path)
+    if not path.exists():
+        return {}
+    try:
+        merged = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise OutputError(f"{path} exists and is not readable JSON ({type(e).__name__}): refusing to "
+                          f"replace it (move it away or choose another --out)") from None
+    if not isinstance(merged, dict):
+        raise OutputError(f"{path} holds a JSON {type(merged).__name__}, not an object: refusing to "
+                          f"replace it (move it away or choose another --out)")
+    return merged
+
+
+def merge_json(path: str | Path, keys: Sequence[str], value: Any) -> dict[str, Any]:
+    """Set ``obj[keys[0]]...[keys[-1]] = value`` in the JSON object at ``path`` and rewrite it atomically.
+
+    The read and the write happen under a blocking lock on the parent directory, so two scripts that
+    finish at once (two learning curves into one file) both keep their entries."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path.parent, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)  # held for one read and one write; released by close (or death)
+        merged = read_json_to_merge(path)
+        node = merged
+        for key in keys[:-1]:
+            node = node.setdefault(key, {})
+        node[keys[-1]] = value
+        atomic_write_json(path, merged)
+    finally:
+        os.close(fd)
+    return merged
+
+
 @contextlib.contextmanager
 def atomic_directory(path: str | Path, overwrite: bool = False, program: str | None = None,
                      legacy: Sequence[str] = ()) -> Iterator[Path]:

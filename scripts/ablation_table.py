@@ -25,9 +25,10 @@ from typing import Any
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
+from momo_rl.cli_errors import run_cli  # noqa: E402
 from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.evaluation.behaviour import behaviour_from_metrics  # noqa: E402
-from momo_rl.io import atomic_write_json  # noqa: E402
+from momo_rl.io import merge_json, read_json_to_merge  # noqa: E402
 
 ROW_KEYS = ("path_cvar_rho", "path_cvar_rho_ci", "path_cvar_rho_seed_mean", "path_delta_c", "waypoint_rho",
             "waypoint_delta_c", "sse_ratio", "leg_collision_frac", "route_change_frac", "safe_route_frac",
@@ -120,15 +121,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--method")
     parser.add_argument("--out")
     cfg = parse_command_line(AblationTableConfig, parser, argv, list_flags(), "ablation_table")
-    table = {v.split("=", 1)[0]: variant_row(Path(v.split("=", 1)[1]), cfg.method) for v in cfg.variants}
     out = Path(cfg.out)
-    merged = json.loads(out.read_text()) if out.is_file() else {}
+    read_json_to_merge(out)  # refuse a corrupt --out before the work, not after it
+    table = {v.split("=", 1)[0]: variant_row(Path(v.split("=", 1)[1]), cfg.method) for v in cfg.variants}
     command = "python scripts/ablation_table.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    merged.setdefault(cfg.name, {})[cfg.map] = {"command": command, "variants": table}
-    atomic_write_json(out, merged)
+    merge_json(out, (cfg.name, cfg.map), {"command": command, "variants": table})
     print(f"{cfg.name} / {cfg.map}\n{markdown(table)}\nwrote {out}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main, user_errors=(ValueError,)))  # every ValueError: bad input

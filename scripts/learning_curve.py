@@ -31,9 +31,10 @@ sys.path.insert(0, str(REPO_ROOT / "scripts"))
 from ablation_table import variant_row  # noqa: E402
 
 from momo_rl.checkpoint import list_checkpoints  # noqa: E402
+from momo_rl.cli_errors import run_cli  # noqa: E402
 from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.evaluation import cli as evaluate_cli  # noqa: E402
-from momo_rl.io import atomic_write_json  # noqa: E402
+from momo_rl.io import merge_json, read_json_to_merge  # noqa: E402
 
 
 @dataclass
@@ -143,15 +144,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     for flag in ("--run", "--name", "--dataset", "--method", "--eval-root", "--out"):
         parser.add_argument(flag)
     cfg = parse_command_line(LearningCurveConfig, parser, own, list_flags(), "learning_curve")
-    run = Path(cfg.run)
+    run, out = Path(cfg.run), Path(cfg.out)
+    read_json_to_merge(out)  # refuse a corrupt --out before the evaluations, not after them
     map_name = json.loads((Path(cfg.dataset) / "meta.json").read_text())["map"]
     points = curve_points(run, Path(cfg.eval_root or run / "eval"), cfg.method, cfg.dataset, extra)
-    out = Path(cfg.out)
-    merged = json.loads(out.read_text()) if out.is_file() else {}
-    merged.setdefault(map_name, {})[cfg.name] = {
+    merge_json(out, (map_name, cfg.name), {
         "command": "python scripts/learning_curve.py " + " ".join(argv), "run": str(run),
-        "evaluate_args": extra, "points": points}
-    atomic_write_json(out, merged)
+        "evaluate_args": extra, "points": points})
     figure = out.with_name(f"{out.stem}_{map_name}_{cfg.name}.png")
     plot(points, f"{map_name}: {cfg.name}", figure)
     print(f"wrote {out} and {figure}")
@@ -159,4 +158,4 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main, user_errors=(ValueError,)))  # every ValueError: bad input

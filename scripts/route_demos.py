@@ -19,7 +19,6 @@ shows; the evaluation's route bars read differently there. The result is merged 
 
 from __future__ import annotations
 
-import json
 import sys
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -31,6 +30,7 @@ import numpy as np
 REPO_ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_ROOT))
 
+from momo_rl.cli_errors import run_cli  # noqa: E402
 from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
 from momo_rl.envs.maps import load_map  # noqa: E402
@@ -43,7 +43,7 @@ from momo_rl.evaluation.routes import (  # noqa: E402
     route_demonstrations,
     sample_route_queries,
 )
-from momo_rl.io import atomic_write_json  # noqa: E402
+from momo_rl.io import merge_json, read_json_to_merge  # noqa: E402
 from policies.grid_planner import GridPlanner  # noqa: E402
 
 
@@ -109,6 +109,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--seed", type=int)
     parser.add_argument("--weights", type=float, nargs="+", help="collector risk weights to try")
     cfg = parse_command_line(RouteDemosConfig, parser, argv, list_flags(), "route_demos")
+    if cfg.out:
+        read_json_to_merge(cfg.out)  # refuse a corrupt --out before the work, not after it
     ds = load_dataset(cfg.dataset, split="train", verify=False)
     grid_map = load_map(ds.meta["map"])
     routes = cfg.routes or grid_map.name
@@ -122,13 +124,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         print_report(name, report)
     if cfg.out:
         out = Path(cfg.out)
-        merged = json.loads(out.read_text()) if out.is_file() else {}
         command = "python scripts/route_demos.py " + " ".join(sys.argv[1:] if argv is None else argv)
-        merged.setdefault(grid_map.name, {})[Path(routes).stem] = {"command": command, "families": result}
-        atomic_write_json(out, merged)
+        merge_json(out, (grid_map.name, Path(routes).stem), {"command": command, "families": result})
         print(f"wrote {out}")
     return 0
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_cli(main))

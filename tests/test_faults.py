@@ -36,7 +36,10 @@ from momo_rl.io import (
     check_overwrite,
     hold_lock,
     mark_output,
+    merge_json,
+    read_json_to_merge,
 )
+from momo_rl.runs import load_script
 
 ROOT = Path(__file__).resolve().parent.parent
 ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
@@ -369,3 +372,35 @@ def test_generation_killed_mid_write_leaves_no_dataset_and_its_partial_is_remove
         "collect.n_trajectories=20", "collect.n_agents=20"])
     generate.generate(cfg, show_progress=False)
     assert not any(tmp_path.glob(".tiny.*.partial")) and load_dataset(out).num_trajectories > 0
+
+
+@pytest.mark.parametrize("content", ["{not json", "[1, 2]", b"\xff\xfe"])
+def test_a_corrupt_merge_target_is_refused_and_left_as_it_was(tmp_path, content):
+    out = tmp_path / "ablations.json"
+    out.write_bytes(content if isinstance(content, bytes) else content.encode())
+    with pytest.raises(OutputError, match="ablations.json"):
+        merge_json(out, ("table", "map"), {"row": 1})
+    assert out.read_bytes() == (content if isinstance(content, bytes) else content.encode())
+
+
+def test_merge_json_keeps_every_other_entry(tmp_path):
+    out = tmp_path / "curves.json"
+    assert read_json_to_merge(out) == {}
+    merge_json(out, ("contour", "momo_s0"), {"points": [1]})
+    merge_json(out, ("apartment", "momo_s0"), {"points": [2]})
+    merge_json(out, ("contour", "pref_s0"), {"points": [3]})
+    contour = {"momo_s0": {"points": [1]}, "pref_s0": {"points": [3]}}
+    assert json.loads(out.read_text()) == {"contour": contour, "apartment": {"momo_s0": {"points": [2]}}}
+
+
+def test_ablation_table_refuses_a_corrupt_out_in_one_line_before_reading_variants(tmp_path, capsys):
+    table = load_script("scripts/ablation_table.py")
+    (tmp_path / "eval").mkdir()
+    (tmp_path / "eval" / "metrics.json").write_text("{}")  # would fail later, were --out not refused first
+    out = tmp_path / "ablations.json"
+    out.write_text('{"kept": tru')
+    argv = ["--name", "t", "--map", "m", "--variants", f"a={tmp_path / 'eval'}", "--out", str(out)]
+    assert run_cli(table.main, argv, user_errors=(ValueError,)) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "ablations.json exists and is not readable JSON" in err[0]
+    assert out.read_text() == '{"kept": tru'
