@@ -150,18 +150,9 @@ def _passage(
     return demos.observation[rows[keep]]
 
 
-def refine_plans(
-    start: Tensor,
-    waypoints: Tensor,
-    goal: Tensor,
-    preference: Tensor,
-    demonstrations: Demonstrations,
-    grid_map: Any,
-    config: RefineConfig | None = None,
-) -> RefinedPlans:
-    """Repair B plans: start, goal [B, obs_dim], waypoints [B, n, obs_dim], preference [B] (each plan's Δ)."""
-    cfg = config or RefineConfig()
-    cfg.validate()
+def _checked_preference(start: Tensor, waypoints: Tensor, goal: Tensor, preference: Tensor,
+                        demonstrations: Demonstrations) -> Tensor:
+    """``preference`` as [B], once the shapes of the plans, the preference and the demonstrations agree."""
     if (
         waypoints.dim() != 3
         or start.shape != goal.shape
@@ -179,6 +170,33 @@ def refine_plans(
     preference = preference.reshape(-1)
     if preference.shape[0] != start.shape[0]:
         raise ValueError(f"preference must have {start.shape[0]} values, got {preference.shape[0]}")
+    return preference
+
+
+def _widening_passage(demonstrations: Demonstrations, xy: Tensor, a: Tensor, b: Tensor, preference: float,
+                      cfg: RefineConfig) -> Tensor | None:
+    """:func:`_passage` at radius, 2 × radius, ... up to ``max_radius``: the first that finds one."""
+    radius = cfg.radius
+    while True:
+        extra = _passage(demonstrations, xy, a, b, preference, cfg, radius)
+        if extra is not None or radius >= cfg.max_radius:
+            return extra
+        radius = min(2 * radius, cfg.max_radius)
+
+
+def refine_plans(
+    start: Tensor,
+    waypoints: Tensor,
+    goal: Tensor,
+    preference: Tensor,
+    demonstrations: Demonstrations,
+    grid_map: Any,
+    config: RefineConfig | None = None,
+) -> RefinedPlans:
+    """Repair B plans: start, goal [B, obs_dim], waypoints [B, n, obs_dim], preference [B] (each plan's Δ)."""
+    cfg = config or RefineConfig()
+    cfg.validate()
+    preference = _checked_preference(start, waypoints, goal, preference, demonstrations)
     dims = list(cfg.goal_dims)
     device = demonstrations.observation.device
     xy = demonstrations.observation[:, dims]
@@ -198,13 +216,7 @@ def refine_plans(
                 a, b = plans[k][leg], plans[k][leg + 1]
                 key = (k, *a[dims].tolist(), *b[dims].tolist())
                 if bad[leg] and key not in tried:
-                    radius = cfg.radius
-                    while True:  # radius, 2 × radius, ... up to max_radius
-                        extra = _passage(demonstrations, xy, a[dims], b[dims], float(preference[k]), cfg,
-                                         radius)
-                        if extra is not None or radius >= cfg.max_radius:
-                            break
-                        radius = min(2 * radius, cfg.max_radius)
+                    extra = _widening_passage(demonstrations, xy, a[dims], b[dims], float(preference[k]), cfg)
                     if extra is None:
                         tried.add(key)
                     else:
