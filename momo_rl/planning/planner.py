@@ -73,6 +73,44 @@ def _check_waypoints(n: Any) -> int:
     return n
 
 
+def _check_options(representation: nn.Module, n_waypoints: int, decode: str, viterbi_weight: float,
+                   index_config: Any) -> None:
+    """Refuse a planner option or a representation the planner cannot use, naming it."""
+    if decode not in (*DECODE_MODES, "viterbi"):
+        raise ValueError(f"decode must be one of {(*DECODE_MODES, 'viterbi')}, got {decode!r}")
+    weight_ok = isinstance(viterbi_weight, (int, float)) and math.isfinite(viterbi_weight)
+    if not (weight_ok and viterbi_weight >= 0):
+        raise ValueError(f"viterbi_weight must be a finite number >= 0, got {viterbi_weight!r}")
+    if index_config is not None and not isinstance(index_config, GridIndexConfig):
+        raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
+    missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
+    if missing:
+        raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+    if representation.plans_by not in PLANS_BY:
+        raise ValueError(f"representation.plans_by must be one of {PLANS_BY}, got "
+                         f"{representation.plans_by!r}")
+    _check_waypoints(n_waypoints)
+
+
+def _checked_support(support_obs: Tensor, support_delta: Tensor, obs_dim: int) -> tuple[Tensor, Tensor]:
+    """The decoding support as tensors [M, obs_dim] and [M], once its shapes and Δ in [0, 1] are checked."""
+    support_obs = torch.as_tensor(support_obs)
+    if support_obs.dim() != 2 or support_obs.shape[1] != obs_dim or support_obs.shape[0] == 0:
+        raise ValueError(
+            f"support_obs must have shape [M, {obs_dim}] (M > 0) to match the representation, "
+            f"got {tuple(support_obs.shape)}"
+        )
+    support_delta = torch.as_tensor(support_delta)
+    if support_delta.dim() == 2 and support_delta.shape[1] == 1:
+        support_delta = support_delta.squeeze(1)
+    if support_delta.shape != support_obs.shape[:1]:
+        raise ValueError(
+            f"support_delta must have shape [{support_obs.shape[0]}] or [{support_obs.shape[0]}, 1], "
+            f"got {tuple(support_delta.shape)}"
+        )
+    check_delta(support_delta, "support delta")
+    return support_obs, support_delta
+
 class LatentPlanner(nn.Module):
     """The planner as a plain module: ``forward(observation, goal, preference) -> (waypoints, latents)``.
 
@@ -116,37 +154,8 @@ class LatentPlanner(nn.Module):
         viterbi_weight: float = 0.0,
     ) -> None:
         super().__init__()
-        if decode not in (*DECODE_MODES, "viterbi"):
-            raise ValueError(f"decode must be one of {(*DECODE_MODES, 'viterbi')}, got {decode!r}")
-        weight_ok = isinstance(viterbi_weight, (int, float)) and math.isfinite(viterbi_weight)
-        if not (weight_ok and viterbi_weight >= 0):
-            raise ValueError(f"viterbi_weight must be a finite number >= 0, got {viterbi_weight!r}")
-        if index_config is not None and not isinstance(index_config, GridIndexConfig):
-            raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
-        missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
-        if missing:
-            raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
-        if representation.plans_by not in PLANS_BY:
-            raise ValueError(
-                f"representation.plans_by must be one of {PLANS_BY}, got {representation.plans_by!r}"
-            )
-        _check_waypoints(n_waypoints)
-        obs_dim = int(representation.obs_dim)
-        support_obs = torch.as_tensor(support_obs)
-        if support_obs.dim() != 2 or support_obs.shape[1] != obs_dim or support_obs.shape[0] == 0:
-            raise ValueError(
-                f"support_obs must have shape [M, {obs_dim}] (M > 0) to match the representation, "
-                f"got {tuple(support_obs.shape)}"
-            )
-        support_delta = torch.as_tensor(support_delta)
-        if support_delta.dim() == 2 and support_delta.shape[1] == 1:
-            support_delta = support_delta.squeeze(1)
-        if support_delta.shape != support_obs.shape[:1]:
-            raise ValueError(
-                f"support_delta must have shape [{support_obs.shape[0]}] or [{support_obs.shape[0]}, 1], "
-                f"got {tuple(support_delta.shape)}"
-            )
-        check_delta(support_delta, "support delta")
+        _check_options(representation, n_waypoints, decode, viterbi_weight, index_config)
+        support_obs, support_delta = _checked_support(support_obs, support_delta, int(representation.obs_dim))
         if isinstance(knn, bool) or not isinstance(knn, int) or not 1 <= knn <= support_obs.shape[0]:
             raise ValueError(f"knn must be an int in [1, {support_obs.shape[0]}], got {knn!r}")
         if device is None:
