@@ -218,49 +218,31 @@ def _chunk_entry(job: tuple[CollectConfig, int, int, int]):
     return _collect_chunk(_PLANNER, *job)
 
 
-def collect(
-    grid_map: GridMap | str,
-    config: CollectConfig,
-    seed: int = 0,
-    workers: int = 1,
-    device: str | torch.device = "cpu",
-    progress: Callable[[int], None] | None = None,
-    planner: GridPlanner | None = None,
-) -> tuple[TensorDict, torch.Tensor, CollectStats]:
-    """Collect ``config.n_trajectories`` trajectories; returns (transitions [N], risk_level [E], stats).
+_Chunk = tuple[dict[str, np.ndarray], np.ndarray, CollectStats]  # a chunk's arrays, risk levels and stats
 
-    The run is cut into chunks of ``config.chunk_trajectories`` trajectories, chunk i seeded with
-    ``SeedSequence([seed, i])``: the data depend on (map, config, seed) only, not on ``workers`` (> 1 runs
-    the chunks in forked processes). ``progress(n)`` is told each time n more trajectories are finished.
-    A prebuilt ``planner`` (same map and risk weights) skips the Q-iteration.
-    """
+
+def _run_chunks(planner: GridPlanner, jobs: list[tuple[CollectConfig, int, int, int]], workers: int,
+                progress: Callable[[int], None] | None) -> list[_Chunk]:
+    """Every chunk's result, in order; more than one worker forks processes that share the planner."""
     global _PLANNER
-    config.validate()
-    grid_map = load_map(grid_map) if isinstance(grid_map, str) else grid_map
-    if workers < 1:
-        raise ValueError(f"workers must be >= 1, got {workers}")
-    if planner is None:
-        planner = GridPlanner(grid_map, config.risk_weights, gamma=config.gamma)
-    elif planner.risk_weights != [float(w) for w in config.risk_weights] or planner.grid_map is not grid_map:
-        raise ValueError("the given planner was built for another map or other risk weights")
-    bounds = list(range(0, config.n_trajectories, config.chunk_trajectories)) + [config.n_trajectories]
-    jobs = [
-        (config, lo, hi - lo, int(np.random.SeedSequence([seed, i]).generate_state(1)[0]))
-        for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:]))
-    ]
     if workers == 1 or len(jobs) == 1:
-        results = [_collect_chunk(planner, *job, progress=progress) for job in jobs]
-    else:
-        _PLANNER = planner
-        try:
-            with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
-                results = []
-                for (_, _, n_eps, _), result in zip(jobs, pool.imap(_chunk_entry, jobs)):
-                    results.append(result)
-                    if progress is not None:
-                        progress(n_eps)
-        finally:
-            _PLANNER = None
+        return [_collect_chunk(planner, *job, progress=progress) for job in jobs]
+    _PLANNER = planner
+    try:
+        with mp.get_context("fork").Pool(min(workers, len(jobs))) as pool:
+            results = []
+            for (_, _, n_eps, _), result in zip(jobs, pool.imap(_chunk_entry, jobs)):
+                results.append(result)
+                if progress is not None:
+                    progress(n_eps)
+            return results
+    finally:
+        _PLANNER = None
+
+
+def _assemble(results: list[_Chunk], grid_map: GridMap,
+              device: str | torch.device) -> tuple[TensorDict, torch.Tensor, CollectStats]:
+    """The chunks joined into one transitions TensorDict (episodes renumbered, costs from the map)."""
     parts, level_parts, stats = [], [], CollectStats()
     offset = 0
     for out, lv, st in results:
@@ -292,3 +274,36 @@ def collect(
     stats.transitions = n
     stats.trajectories = len(risk_level)
     return td, risk_level, stats
+
+
+def collect(
+    grid_map: GridMap | str,
+    config: CollectConfig,
+    seed: int = 0,
+    workers: int = 1,
+    device: str | torch.device = "cpu",
+    progress: Callable[[int], None] | None = None,
+    planner: GridPlanner | None = None,
+) -> tuple[TensorDict, torch.Tensor, CollectStats]:
+    """Collect ``config.n_trajectories`` trajectories; returns (transitions [N], risk_level [E], stats).
+
+    The run is cut into chunks of ``config.chunk_trajectories`` trajectories, chunk i seeded with
+    ``SeedSequence([seed, i])``: the data depend on (map, config, seed) only, not on ``workers`` (> 1 runs
+    the chunks in forked processes). ``progress(n)`` is told each time n more trajectories are finished.
+    A prebuilt ``planner`` (same map and risk weights) skips the Q-iteration.
+    """
+    config.validate()
+    grid_map = load_map(grid_map) if isinstance(grid_map, str) else grid_map
+    if workers < 1:
+        raise ValueError(f"workers must be >= 1, got {workers}")
+    if planner is None:
+        planner = GridPlanner(grid_map, config.risk_weights, gamma=config.gamma)
+    elif planner.risk_weights != [float(w) for w in config.risk_weights] or planner.grid_map is not grid_map:
+        raise ValueError("the given planner was built for another map or other risk weights")
+    bounds = list(range(0, config.n_trajectories, config.chunk_trajectories)) + [config.n_trajectories]
+    jobs = [
+        (config, lo, hi - lo, int(np.random.SeedSequence([seed, i]).generate_state(1)[0]))
+        for i, (lo, hi) in enumerate(zip(bounds[:-1], bounds[1:]))
+    ]
+    results = _run_chunks(planner, jobs, workers, progress)
+    return _assemble(results, grid_map, device)
