@@ -103,21 +103,15 @@ def read_json_to_merge(path: str | Path) -> dict[str, Any]:
 def merge_json(path: str | Path, keys: Sequence[str], value: Any) -> dict[str, Any]:
     """Set ``obj[keys[0]]...[keys[-1]] = value`` in the JSON object at ``path`` and rewrite it atomically.
 
-    The read and the write happen under a blocking lock on the parent directory, so two scripts that
-    finish at once (two learning curves into one file) both keep their entries."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path.parent, os.O_RDONLY)
-    try:
-        fcntl.flock(fd, fcntl.LOCK_EX)  # held for one read and one write; released by close (or death)
+    The read and the write happen under :func:`hold_lock` with ``wait=True``, so two scripts that finish at
+    once (two learning curves into one file) both keep their entries: the second waits, it is not refused."""
+    with hold_lock(path, wait=True):  # held for one read and one write
         merged = read_json_to_merge(path)
         node = merged
         for key in keys[:-1]:
             node = node.setdefault(key, {})
         node[keys[-1]] = value
         atomic_write_json(path, merged)
-    finally:
-        os.close(fd)
     return merged
 
 
@@ -333,19 +327,20 @@ def _holder(lock_file: Path) -> str:
 
 
 @contextlib.contextmanager
-def hold_lock(path: str | Path) -> Iterator[Path]:
+def hold_lock(path: str | Path, wait: bool = False) -> Iterator[Path]:
     """Hold an exclusive OS lock (``fcntl.flock``) on the output ``path`` for the block.
 
     The lock is the kernel's: a process that dies, even by ``kill -9``, releases it. A second writer is
-    refused at once with :class:`LockError` naming the holder's PID. Re-entrant within one process is
-    *not* supported (a second ``hold_lock`` of the same path from the same process is refused too).
+    refused at once with :class:`LockError` naming the holder's PID, or with ``wait=True`` (for a short
+    read-modify-write) waits for it. Re-entrant within one process is *not* supported (a second
+    ``hold_lock`` of the same path from the same process is refused too, or waits forever).
     """
     lock_file = lock_path(path)
     lock_file.parent.mkdir(parents=True, exist_ok=True)
     while True:
         fd = os.open(lock_file, os.O_RDWR | os.O_CREAT, 0o666)
         try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            fcntl.flock(fd, fcntl.LOCK_EX if wait else fcntl.LOCK_EX | fcntl.LOCK_NB)
         except OSError as e:
             os.close(fd)
             if e.errno not in (errno.EWOULDBLOCK, errno.EAGAIN, errno.EACCES):

@@ -101,6 +101,9 @@ def _draw_tasks(planner: GridPlanner, n: int, min_hops: int, max_risk: float, rn
     return starts, goals, s_rc, g_rc
 
 
+_Chunk = tuple[dict[str, np.ndarray], np.ndarray, CollectStats]  # a chunk's arrays, risk levels and stats
+
+
 class _ChunkRun:
     """K agents in one MuJoCo model collecting one chunk's trajectories: every agent that finishes (goal
     reached or step budget spent) starts the chunk's next episode until ``n_episodes`` have run."""
@@ -182,7 +185,7 @@ class _ChunkRun:
                 if progress is not None:
                     progress(len(finished))
 
-    def result(self) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
+    def result(self) -> _Chunk:
         """Transitions by trajectory (steps in time order, episodes renumbered 0..), their levels, stats."""
         episode = np.concatenate(self.records["episode"])
         order = np.argsort(episode, kind="stable")  # contiguous trajectories, steps in time order
@@ -203,7 +206,7 @@ def _collect_chunk(
     n_episodes: int,
     seed: int,
     progress: Callable[[int], None] | None = None,
-) -> tuple[dict[str, np.ndarray], np.ndarray, CollectStats]:
+) -> _Chunk:
     """Trajectories ``first_episode .. first_episode + n_episodes - 1`` of the run, from their own seed."""
     chunk = _ChunkRun(planner, cfg, first_episode, n_episodes, np.random.default_rng(seed))
     chunk.run(progress)
@@ -216,9 +219,6 @@ _PLANNER: GridPlanner | None = None  # shared with forked workers (copy-on-write
 def _chunk_entry(job: tuple[CollectConfig, int, int, int]):
     assert _PLANNER is not None
     return _collect_chunk(_PLANNER, *job)
-
-
-_Chunk = tuple[dict[str, np.ndarray], np.ndarray, CollectStats]  # a chunk's arrays, risk levels and stats
 
 
 def _run_chunks(planner: GridPlanner, jobs: list[tuple[CollectConfig, int, int, int]], workers: int,

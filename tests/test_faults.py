@@ -15,6 +15,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -404,3 +405,21 @@ def test_ablation_table_refuses_a_corrupt_out_in_one_line_before_reading_variant
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "ablations.json exists and is not readable JSON" in err[0]
     assert out.read_text() == '{"kept": tru'
+
+
+def test_merge_json_waits_for_a_holder_of_its_file_instead_of_refusing(tmp_path):
+    out = tmp_path / "curves.json"
+    out.write_text('{"kept": 1}')
+    child = _hold_in_child(out)
+    try:
+        with pytest.raises(LockError, match=f"PID {child.pid}"):  # the refusing writers still refuse
+            with hold_lock(out):
+                pass
+        threading.Timer(1.0, child.kill).start()  # the holder dies a second later: the merge goes on then
+        began = time.monotonic()
+        merge_json(out, ("contour", "momo_s0"), {"points": [1]})
+        assert time.monotonic() - began >= 0.9
+    finally:
+        child.kill()
+        child.wait()
+    assert json.loads(out.read_text()) == {"kept": 1, "contour": {"momo_s0": {"points": [1]}}}

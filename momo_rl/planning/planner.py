@@ -111,6 +111,7 @@ def _checked_support(support_obs: Tensor, support_delta: Tensor, obs_dim: int) -
     check_delta(support_delta, "support delta")
     return support_obs, support_delta
 
+
 class LatentPlanner(nn.Module):
     """The planner as a plain module: ``forward(observation, goal, preference) -> (waypoints, latents)``.
 
