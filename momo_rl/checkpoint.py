@@ -289,28 +289,38 @@ def check_dataset_env(ckpt: Checkpoint, dataset_meta: Mapping[str, Any], source:
     same_data = ckpt.dataset_hash is not None and ckpt.dataset_hash == train_hash
     recorded = ckpt.extra.get(DATASET_ENV) if isinstance(ckpt.extra, Mapping) else None
     if isinstance(recorded, Mapping):
-        mine = {k: recorded.get(k) for k in ("env", "map", "obs_dim")}
-        theirs = dataset_env(dataset_meta, obs_dim)
-        info = {"dataset_hash_match": same_data, "recorded_env": mine, "warnings": []}
+        return _check_recorded_env(ckpt, recorded, dataset_env(dataset_meta, obs_dim), where, same_data,
+                                   train_hash)
+    return _check_legacy_env(ckpt, dataset_meta, where, same_data, train_hash)
 
-        def shown(e: Mapping[str, Any]) -> str:
-            return f"map {e['map']!r} (env {e['env']!r}, observations of size {e['obs_dim']})"
 
-        both = [k for k in mine if mine[k] is not None and theirs[k] is not None]
-        differ = [k for k in both if mine[k] != theirs[k]]
-        if differ:
-            raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}, but the dataset is "
-                                  f"{shown(theirs)} (they differ in {', '.join(differ)})")
-        if not same_data and not {"env", "map"} & set(both):
-            raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}; the dataset records "
-                                  f"{shown(theirs)}: no map or env to compare")
-        if not same_data:
-            info["warnings"].append(
-                f"{where} was trained on other data of map {mine['map']!r} (training dataset hash "
-                f"{str(ckpt.dataset_hash)[:12]}…, this dataset's {str(train_hash)[:12]}…)")
-        return info
+def _check_recorded_env(ckpt: Checkpoint, recorded: Mapping[str, Any], theirs: Mapping[str, Any], where: Any,
+                        same_data: bool, train_hash: Any) -> dict[str, Any]:
+    """check_dataset_env for a checkpoint that records its training data's env, map and observation size."""
+    mine = {k: recorded.get(k) for k in ("env", "map", "obs_dim")}
+    info = {"dataset_hash_match": same_data, "recorded_env": mine, "warnings": []}
 
-    # legacy checkpoints: no environment record
+    def shown(e: Mapping[str, Any]) -> str:
+        return f"map {e['map']!r} (env {e['env']!r}, observations of size {e['obs_dim']})"
+
+    both = [k for k in mine if mine[k] is not None and theirs[k] is not None]
+    differ = [k for k in both if mine[k] != theirs[k]]
+    if differ:
+        raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}, but the dataset is "
+                              f"{shown(theirs)} (they differ in {', '.join(differ)})")
+    if not same_data and not {"env", "map"} & set(both):
+        raise CheckpointError(f"checkpoint {where} was trained on {shown(mine)}; the dataset records "
+                              f"{shown(theirs)}: no map or env to compare")
+    if not same_data:
+        info["warnings"].append(
+            f"{where} was trained on other data of map {mine['map']!r} (training dataset hash "
+            f"{str(ckpt.dataset_hash)[:12]}…, this dataset's {str(train_hash)[:12]}…)")
+    return info
+
+
+def _check_legacy_env(ckpt: Checkpoint, dataset_meta: Mapping[str, Any], where: Any, same_data: bool,
+                      train_hash: Any) -> dict[str, Any]:
+    """check_dataset_env for an older checkpoint without the env record: compare the map/env names it has."""
     names = {**_find_env_names(ckpt.config), **_find_env_names(ckpt.extra, "extra.")}
     names.update(_training_dataset_env(ckpt.config))
     info = {"dataset_hash_match": same_data, "recorded_env": names, "warnings": []}
