@@ -243,15 +243,35 @@ def roll_out(
     follower = WaypointFollower(waypoints, goals, cfg.switch_radius, cfg.waypoint_steps, cfg.goal_radius,
                                 cfg.lookahead)
     env = TransformedEnv(base, follower)
-    t_max = cfg.max_steps
-    positions = torch.zeros(b, t_max + 1, base.goal_dim, device=device)
+    tic = time.perf_counter()
+    trace = _run_episode(env, tracker, starts, cfg.max_steps, base.goal_dim)
+    t_used = trace["positions"].shape[1] - 1
+    steps, costs, contact = trace["steps"], trace["costs"], trace["contact"]
+    valid = torch.arange(t_used, device=device) < steps[:, None]
+    return Rollouts(
+        positions=trace["positions"],
+        costs=costs,
+        contact=contact,
+        waypoint_index=trace["waypoint_index"],
+        steps=steps,
+        success=trace["success"],
+        cvar=cvar(costs, cfg.alpha, lengths=steps.clamp(max=t_used)),
+        total_cost=(costs * valid).sum(1),
+        contact_steps=(contact & valid).sum(1),
+        wall_s=time.perf_counter() - tic,
+    )
+
+
+def _run_episode(env: TransformedEnv, tracker: TensorDictModuleBase, starts: torch.Tensor, t_max: int,
+                 goal_dim: int) -> dict[str, torch.Tensor]:
+    """Step the B rollouts until all have arrived or t_max steps pass; traces cut to the steps used."""
+    b, device = starts.shape[0], starts.device
+    positions = torch.zeros(b, t_max + 1, goal_dim, device=device)
     costs = torch.zeros(b, t_max, device=device)
     contact = torch.zeros(b, t_max, dtype=torch.bool, device=device)
     index = torch.zeros(b, t_max, dtype=torch.long, device=device)
     finished = torch.zeros(b, dtype=torch.bool, device=device)
     steps = torch.full((b,), t_max, dtype=torch.long, device=device)
-
-    tic = time.perf_counter()
     td = env.reset(TensorDict({"start": starts}, batch_size=[b], device=device))
     positions[:, 0] = td.get("achieved_goal")
     t = 0
@@ -269,20 +289,8 @@ def roll_out(
             if finished.all():
                 break
             td = step_mdp(td)
-    t_used = t + 1
-    valid = torch.arange(t_used, device=device) < steps[:, None]
-    costs, contact, index = costs[:, :t_used], contact[:, :t_used], index[:, :t_used]
-    return Rollouts(
-        positions=positions[:, : t_used + 1],
-        costs=costs,
-        contact=contact,
-        waypoint_index=index,
-        steps=steps,
-        success=finished,
-        cvar=cvar(costs, cfg.alpha, lengths=steps.clamp(max=t_used)),
-        total_cost=(costs * valid).sum(1),
-        contact_steps=(contact & valid).sum(1),
-        wall_s=time.perf_counter() - tic,
-    )
+    n = t + 1
+    return {"positions": positions[:, : n + 1], "costs": costs[:, :n], "contact": contact[:, :n],
+            "waypoint_index": index[:, :n], "steps": steps, "success": finished}
 
 
