@@ -73,14 +73,7 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
     b, t_max = len(starts), cfg.max_steps
     if b == 0:
         raise ValueError("no rollouts: starts is empty")
-    sim = spec.make_simulator(b)
-    if policy is None:
-        tracker = spec.make_tracker(b)
-    else:
-        from policies.drone_control import PolicyWaypointFollower
-
-        tracker = PolicyWaypointFollower(b, policy, spec.world, lookahead=cfg.lookahead)
-    tracker.switch_radius = cfg.switch_radius
+    sim, tracker = spec.make_simulator(b), _drone_follower(spec, b, cfg, policy)
     plans = [np.concatenate([w, g[None]]) for w, g in zip(waypoints, goals)]
     sim.reset(np.arange(b), starts)
     tracker.assign(range(b), plans)
@@ -108,20 +101,39 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
             break
         _advance_stuck(tracker, plans, offset, steps_on, cfg.waypoint_steps)
     used = t + 1
-    cost_t, contact_t = torch.as_tensor(costs[:, :used]), torch.as_tensor(contact[:, :used])
-    steps_t = torch.as_tensor(steps)
+    return _as_rollouts(positions[:, : used + 1], costs[:, :used], contact[:, :used], index[:, :used], steps,
+                        finished, cfg.alpha, time.perf_counter() - tic)
+
+
+def _drone_follower(spec: Any, b: int, cfg: RolloutConfig, policy: Any) -> Any:
+    """The spec's geometric waypoint follower, or one that asks ``policy`` for the commands."""
+    if policy is None:
+        tracker = spec.make_tracker(b)
+    else:
+        from policies.drone_control import PolicyWaypointFollower
+
+        tracker = PolicyWaypointFollower(b, policy, spec.world, lookahead=cfg.lookahead)
+    tracker.switch_radius = cfg.switch_radius
+    return tracker
+
+
+def _as_rollouts(positions: np.ndarray, costs: np.ndarray, contact: np.ndarray, index: np.ndarray,
+                 steps: np.ndarray, finished: np.ndarray, alpha: float, wall_s: float) -> Rollouts:
+    """Rollouts from traces already cut to the steps used (``costs`` [B, T], ``positions`` [B, T + 1, 3])."""
+    used = costs.shape[1]
+    cost_t, contact_t, steps_t = torch.as_tensor(costs), torch.as_tensor(contact), torch.as_tensor(steps)
     valid = torch.arange(used) < steps_t[:, None]
     return Rollouts(
-        positions=torch.as_tensor(positions[:, : used + 1], dtype=torch.float32),
+        positions=torch.as_tensor(positions, dtype=torch.float32),
         costs=cost_t.float(),
         contact=contact_t,
-        waypoint_index=torch.as_tensor(index[:, :used]),
+        waypoint_index=torch.as_tensor(index),
         steps=steps_t,
         success=torch.as_tensor(finished),
-        cvar=cvar(cost_t, cfg.alpha, lengths=steps_t.clamp(max=used)).float(),
+        cvar=cvar(cost_t, alpha, lengths=steps_t.clamp(max=used)).float(),
         total_cost=(cost_t * valid).sum(1).float(),
         contact_steps=(contact_t & valid).sum(1),
-        wall_s=time.perf_counter() - tic,
+        wall_s=wall_s,
     )
 
 
