@@ -286,18 +286,23 @@ def write_dataset(
         "action_dim": int(transitions[ACTION].shape[-1]),
         "counts": {}, "content_hash": {}, "files": {},
     }
+    labels = {"cvar": cvar, "delta": delta, "risk_level": risk_level}
     with atomic_directory(path, overwrite) as tmp:
         for split, ids in (("train", (~held).nonzero().reshape(-1)), ("held", held.nonzero().reshape(-1))):
-            steps, traj = _split_rows(transitions, starts, lengths, ids,
-                                      {"cvar": cvar, "delta": delta, "risk_level": risk_level})
-            files = _save_split(tmp / split, steps, traj)
-            meta["files"][split] = files
-            meta["content_hash"][split] = _split_hash(files)
-            n_steps = int(steps.batch_size[0])
-            meta["counts"][split] = {"trajectories": int(ids.numel()), "transitions": n_steps}
+            _store_split(tmp, split, _split_rows(transitions, starts, lengths, ids, labels), meta)
         atomic_write_json(tmp / META_FILE, meta)
         mark_output(tmp, DATASET_PROGRAM)
     return path
+
+
+def _store_split(root: Path, split: str, rows: tuple[TensorDictBase, TensorDictBase],
+                 meta: dict[str, Any]) -> None:
+    """Save one split's steps and trajectories under ``root/split``; record its files, hash and counts."""
+    steps, traj = rows
+    files = _save_split(root / split, steps, traj)
+    meta["files"][split] = files
+    meta["content_hash"][split] = _split_hash(files)
+    meta["counts"][split] = {"trajectories": int(traj.batch_size[0]), "transitions": int(steps.batch_size[0])}
 
 
 # ----------------------------------------------------------------------------------------- loading
