@@ -22,9 +22,11 @@ import sys
 import time
 from dataclasses import dataclass, field, make_dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import yaml
+from tensordict import TensorDictBase
 from tqdm import tqdm
 
 from momo_rl.checkpoint import CheckpointError, load_checkpoint
@@ -36,7 +38,7 @@ from momo_rl.data.scaler import DeltaScaler
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
 from momo_rl.io import ExistsError, check_output_path, check_overwrite, hold_lock, remove_stale_partials
 from momo_rl.runs import describe_machine
-from policies.collect import CollectConfig
+from policies.collect import CollectConfig, CollectStats
 
 
 @dataclass
@@ -127,34 +129,10 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     torch.set_num_threads(1)  # the collector is numpy/MuJoCo; keep torch from competing for the cores
 
     t0 = time.perf_counter()
-    with tqdm(
-        total=cfg.collect.n_trajectories,
-        desc=f"collect {spec.name}",
-        unit="traj",
-        disable=not show_progress,
-        file=sys.stderr,
-    ) as bar:
-        collect = shards.merged_collection(cfg, spec) if cfg.merge_shards else spec.collect
-        transitions, risk_level, stats = collect(
-            cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update
-        )
+    transitions, risk_level, stats = _collect(cfg, spec, show_progress)
     collect_s = time.perf_counter() - t0
     if stats.trajectories < 2:
         raise RuntimeError(f"only {stats.trajectories} trajectories reached their goal; nothing written")
-    metadata = {
-        "env": spec.gym_id or env_id_of(spec.name),
-        "env_spec": spec.name,  # momo_rl.envs.get(name) / spec_for_map(map_file) finds the environment
-        **spec.dataset_metadata(cfg.collect),  # map (or world) facts, risk levels and what they mean
-        "seeds": {"collection": cfg.seed, "split": cfg.seed},
-        "generator": to_dict(cfg),
-        "collection": {
-            "physics_steps": stats.steps,
-            "truncated_dropped": stats.truncated,
-            "seconds": round(collect_s, 2),
-            "transitions_per_s": round(stats.transitions / max(collect_s, 1e-9), 1),
-        },
-        "machine": describe_machine("cpu"),
-    }
     t1 = time.perf_counter()
     path = write_dataset(
         out,
@@ -164,7 +142,7 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
         scaler=scaler,
         held_fraction=cfg.held_fraction,
         seed=cfg.seed,
-        metadata=metadata,
+        metadata=_dataset_metadata(cfg, spec, stats, collect_s),
         overwrite=cfg.overwrite,
     )
     write_s = time.perf_counter() - t1
@@ -180,6 +158,34 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
     }
     print(json.dumps(summary))
     return path
+
+
+def _collect(cfg: GenerateConfig, spec: EnvSpec,
+             show_progress: bool) -> tuple[TensorDictBase, torch.Tensor, CollectStats]:
+    """The spec's collection (or the merge of its shards) under a progress bar in trajectories."""
+    with tqdm(total=cfg.collect.n_trajectories, desc=f"collect {spec.name}", unit="traj",
+              disable=not show_progress, file=sys.stderr) as bar:
+        collect = shards.merged_collection(cfg, spec) if cfg.merge_shards else spec.collect
+        return collect(cfg.collect, seed=cfg.seed, workers=cfg.workers, progress=bar.update)
+
+
+def _dataset_metadata(cfg: GenerateConfig, spec: EnvSpec, stats: CollectStats,
+                      collect_s: float) -> dict[str, Any]:
+    """What meta.json records about the environment, the generator and the collection run."""
+    return {
+        "env": spec.gym_id or env_id_of(spec.name),
+        "env_spec": spec.name,  # momo_rl.envs.get(name) / spec_for_map(map_file) finds the environment
+        **spec.dataset_metadata(cfg.collect),  # map (or world) facts, risk levels and what they mean
+        "seeds": {"collection": cfg.seed, "split": cfg.seed},
+        "generator": to_dict(cfg),
+        "collection": {
+            "physics_steps": stats.steps,
+            "truncated_dropped": stats.truncated,
+            "seconds": round(collect_s, 2),
+            "transitions_per_s": round(stats.transitions / max(collect_s, 1e-9), 1),
+        },
+        "machine": describe_machine("cpu"),
+    }
 
 
 def config_schema(spec: EnvSpec) -> type[GenerateConfig]:
