@@ -215,6 +215,27 @@ class Rollouts:
         names = [f.name for f in dataclasses.fields(self) if f.name != "wall_s"]
         return {name: getattr(self, name).cpu().numpy() for name in names}
 
+    @classmethod
+    def from_traces(cls, positions: Any, costs: Any, contact: Any, waypoint_index: Any, steps: Any,
+                    success: Any, alpha: float, wall_s: float) -> Rollouts:
+        """Rollouts from traces (tensors or arrays) cut to the T steps used: ``costs`` [B, T], ``positions``
+        [B, T + 1, g]; the totals and the CVaR count only each rollout's first ``steps`` steps."""
+        cost_t, contact_t, steps_t = torch.as_tensor(costs), torch.as_tensor(contact), torch.as_tensor(steps)
+        used = cost_t.shape[1]
+        valid = torch.arange(used, device=cost_t.device) < steps_t[:, None]
+        return cls(
+            positions=torch.as_tensor(positions, dtype=torch.float32),
+            costs=cost_t.float(),
+            contact=contact_t,
+            waypoint_index=torch.as_tensor(waypoint_index),
+            steps=steps_t,
+            success=torch.as_tensor(success),
+            cvar=cvar(cost_t, alpha, lengths=steps_t.clamp(max=used)).float(),
+            total_cost=(cost_t * valid).sum(1).float(),
+            contact_steps=(contact_t & valid).sum(1),
+            wall_s=wall_s,
+        )
+
 
 def roll_out(
     tracker: TensorDictModuleBase,
@@ -245,21 +266,7 @@ def roll_out(
     env = TransformedEnv(base, follower)
     tic = time.perf_counter()
     trace = _run_episode(env, tracker, starts, cfg.max_steps, base.goal_dim)
-    t_used = trace["positions"].shape[1] - 1
-    steps, costs, contact = trace["steps"], trace["costs"], trace["contact"]
-    valid = torch.arange(t_used, device=device) < steps[:, None]
-    return Rollouts(
-        positions=trace["positions"],
-        costs=costs,
-        contact=contact,
-        waypoint_index=trace["waypoint_index"],
-        steps=steps,
-        success=trace["success"],
-        cvar=cvar(costs, cfg.alpha, lengths=steps.clamp(max=t_used)),
-        total_cost=(costs * valid).sum(1),
-        contact_steps=(contact & valid).sum(1),
-        wall_s=time.perf_counter() - tic,
-    )
+    return Rollouts.from_traces(**trace, alpha=cfg.alpha, wall_s=time.perf_counter() - tic)
 
 
 def _run_episode(env: TransformedEnv, tracker: TensorDictModuleBase, starts: torch.Tensor, t_max: int,

@@ -32,7 +32,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from momo_rl.data.cvar import cvar
 from momo_rl.evaluation.closed_loop import (
     ClosedLoopConfig,
     fixed_plans,
@@ -101,8 +100,8 @@ def roll_out_drone(spec: Any, starts: np.ndarray, waypoints: np.ndarray, goals: 
             break
         _advance_stuck(tracker, plans, offset, steps_on, cfg.waypoint_steps)
     used = t + 1
-    return _as_rollouts(positions[:, : used + 1], costs[:, :used], contact[:, :used], index[:, :used], steps,
-                        finished, cfg.alpha, time.perf_counter() - tic)
+    return Rollouts.from_traces(positions[:, : used + 1], costs[:, :used], contact[:, :used], index[:, :used],
+                                steps, finished, cfg.alpha, time.perf_counter() - tic)
 
 
 def _drone_follower(spec: Any, b: int, cfg: RolloutConfig, policy: Any) -> Any:
@@ -115,26 +114,6 @@ def _drone_follower(spec: Any, b: int, cfg: RolloutConfig, policy: Any) -> Any:
         tracker = PolicyWaypointFollower(b, policy, spec.world, lookahead=cfg.lookahead)
     tracker.switch_radius = cfg.switch_radius
     return tracker
-
-
-def _as_rollouts(positions: np.ndarray, costs: np.ndarray, contact: np.ndarray, index: np.ndarray,
-                 steps: np.ndarray, finished: np.ndarray, alpha: float, wall_s: float) -> Rollouts:
-    """Rollouts from traces already cut to the steps used (``costs`` [B, T], ``positions`` [B, T + 1, 3])."""
-    used = costs.shape[1]
-    cost_t, contact_t, steps_t = torch.as_tensor(costs), torch.as_tensor(contact), torch.as_tensor(steps)
-    valid = torch.arange(used) < steps_t[:, None]
-    return Rollouts(
-        positions=torch.as_tensor(positions, dtype=torch.float32),
-        costs=cost_t.float(),
-        contact=contact_t,
-        waypoint_index=torch.as_tensor(index),
-        steps=steps_t,
-        success=torch.as_tensor(finished),
-        cvar=cvar(cost_t, alpha, lengths=steps_t.clamp(max=used)).float(),
-        total_cost=(cost_t * valid).sum(1).float(),
-        contact_steps=(contact_t & valid).sum(1),
-        wall_s=wall_s,
-    )
 
 
 # env name -> rollout(spec, starts, waypoints, goals, cfg[, policy=...]); with a ``policy`` keyword the env's
