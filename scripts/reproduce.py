@@ -13,7 +13,9 @@ command printed before it runs:
    recipe) into ``<runs-dir>/drone/<method>-s<seed>``, then a ``DONE`` marker there; a run with ``DONE``
    is skipped, a partial one resumed. IvI is always trained: it is the waypoint-SSE reference;
 3. one ``evaluate`` of every run (each method's seeds as repeated ``--checkpoints name=PATH``, IvI as
-   ``--ivi``), open loop and ``--closed-loop --layers none,geometry_detour``, into ``<runs-dir>/drone/eval``
+   ``--ivi``), open loop and ``--closed-loop --layers none,geometry_detour``, decoded by Viterbi over each
+   waypoint's 64 nearest held-out states (``--decode exact --knn 1``: nearest neighbour), into
+   ``<runs-dir>/drone/eval``
    (not redone while ``<runs-dir>/drone/eval.json`` records the same command, checkpoints and commit),
    the closed loop flown by the geometric controller and by a SAC tracker
    (``<trackers-dir>/drone/tracker.pt``),
@@ -31,6 +33,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 import shlex
 import shutil
 import subprocess
@@ -44,6 +47,7 @@ from typing import Any
 from momo_rl.checkpoint import list_checkpoints
 from momo_rl.config import REPO_ROOT, flag_parser, parse_command_line
 from momo_rl.evaluation.behaviour import write_env_report
+from momo_rl.evaluation.config import DECODERS
 from momo_rl.runs import load_script
 
 ENVS = ("drone", "point")
@@ -78,6 +82,11 @@ class DroneConfig(reproduce_point.ReproduceOptions):
     queries: int = 50
     figure_queries: int = 4  # queries in the 3-D figures
     figures: bool = True  # the 3-D figures (--no-figures: false)
+    # evaluate's decoding: the Drone's default is Viterbi over each waypoint's 64 nearest held-out states
+    # (docs/experiments.md, "Viterbi decoding on the Drone"); decode=exact knn=1 is nearest neighbour
+    decode: str = "viterbi"
+    knn: int = 64
+    viterbi_weight: float = 0.1
     tracker: bool = True  # also a SAC tracker (trained when missing) in the closed loop (--no-tracker: false)
     trackers_dir: str = "runs/tracker"  # <trackers_dir>/drone/tracker.pt
     tracker_set: list[str] = field(default_factory=list)  # extra train_tracker overrides
@@ -87,6 +96,17 @@ class DroneConfig(reproduce_point.ReproduceOptions):
         super().validate()
         if self.figure_queries < 1:
             raise ValueError(f"--figure-queries must be >= 1, got {self.figure_queries}")
+        if self.decode not in DECODERS:
+            raise ValueError(f"--decode must be one of {', '.join(DECODERS)}, got {self.decode!r}")
+        if self.knn < 1:
+            raise ValueError(f"--knn must be >= 1, got {self.knn}")
+        if not math.isfinite(self.viterbi_weight) or self.viterbi_weight < 0:
+            raise ValueError(f"--viterbi-weight must be a finite number >= 0, got {self.viterbi_weight}")
+
+    def decoding_args(self) -> list[str]:
+        """evaluate's decoding flags (``eval_args`` comes after them, so a flag there wins)."""
+        args = ["--decode", self.decode, "--knn", str(self.knn)]
+        return args + (["--viterbi-weight", str(self.viterbi_weight)] if self.decode == "viterbi" else [])
 
 
 def drone_parser() -> argparse.ArgumentParser:
@@ -94,6 +114,10 @@ def drone_parser() -> argparse.ArgumentParser:
     p = flag_parser(DroneConfig, __doc__, prog="reproduce.py --env drone")
     reproduce_point.add_shared_arguments(p, DroneConfig(), "configs/repr/drone.yaml")
     p.add_argument("--figure-queries", type=int, help="queries in the 3-D figures (default 4)")
+    p.add_argument("--decode", help="evaluate's decoding: viterbi (default) | exact (nearest neighbours)")
+    p.add_argument("--knn", type=int, help="viterbi: candidates per waypoint (default 64); exact: k nearest")
+    p.add_argument("--viterbi-weight", type=float,
+                   help="viterbi: pull towards each latent waypoint (default 0.1)")
     p.add_argument("--no-figures", action="store_true", help="no 3-D figures")
     p.add_argument("--no-tracker", action="store_true",
                    help="no SAC tracker: the closed loop flies the geometric controller only")
@@ -137,9 +161,9 @@ def tracker_path(cfg: DroneConfig) -> Path:
 
 def point_pipeline(cfg: DroneConfig) -> Any:
     """reproduce_point's Pipeline (run or print a command, resume, timings), set up for the Drone: its
-    evaluation adds the closed loop, with the SAC tracker unless ``--no-tracker``."""
+    evaluation adds the closed loop, with the SAC tracker unless ``--no-tracker``, and the decoding."""
     sac = ["--tracker", f"sac={tracker_path(cfg)}"] if cfg.tracker else []
-    eval_args = shlex.join([*CLOSED_LOOP, *sac, *shlex.split(cfg.eval_args)])
+    eval_args = shlex.join([*CLOSED_LOOP, *sac, *cfg.decoding_args(), *shlex.split(cfg.eval_args)])
     return reproduce_point.Pipeline(dataclasses.replace(cfg, eval_args=eval_args))
 
 

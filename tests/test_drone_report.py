@@ -69,7 +69,19 @@ def test_dry_run_prints_the_train_and_evaluate_commands(reproduce, tmp_path, cap
     e = evaluate[0]
     assert e.count("momo=") == 2 and e.count("ivi_sa=") == 2 and e.count("--ivi ") == 2
     assert "--closed-loop --layers none,geometry_detour" in e and "--queries 50" in e
+    assert "--decode viterbi --knn 64 --viterbi-weight 0.1" in e  # the Drone's default decoding
     assert not (tmp_path / "data").exists() and not (tmp_path / "results").exists()  # ran nothing
+
+
+def test_decoding_flags_reach_evaluate_and_eval_args_win(reproduce, tmp_path, capsys):
+    base = ["--env", "drone", "--dry-run", "--methods", "momo", "--data-dir", str(tmp_path / "data"),
+            "--runs-dir", str(tmp_path / "runs"), "--results", str(tmp_path / "results"), "--no-tracker"]
+    assert reproduce.main([*base, "--decode", "exact", "--knn", "1"]) == 0
+    e = next(x for x in capsys.readouterr().out.splitlines() if "momo_rl.evaluation.cli" in x)
+    assert "--decode exact --knn 1" in e and "--viterbi-weight" not in e  # nearest neighbour
+    assert reproduce.main([*base, "--eval-args", "--knn 8"]) == 0
+    e = next(x for x in capsys.readouterr().out.splitlines() if "momo_rl.evaluation.cli" in x)
+    assert e.index("--knn 64") < e.index("--knn 8")  # evaluate's argparse keeps the last one
 
 
 def test_reproduce_refuses_bad_arguments(reproduce, tmp_path):

@@ -36,9 +36,9 @@ CASES = [
       "dataset_size=tiny", "dry_run=true"]),
     ("scripts/reproduce.py", "parse_drone",
      ["--methods", "momo", "--seeds", "2", "--queries", "7", "--no-figures", "--figure-queries", "2",
-      "--runs-dir", "r", "--eval-args", "--knn 2"],
+      "--runs-dir", "r", "--eval-args", "--knn 2", "--decode", "exact", "--knn", "3"],
      ["methods=[momo]", "seeds=[2]", "queries=7", "figures=false", "figure_queries=2", "runs_dir=r",
-      "eval_args='--knn 2'"]),
+      "eval_args='--knn 2'", "decode=exact", "knn=3"]),
 ]
 
 
@@ -78,6 +78,8 @@ def test_precedence_defaults_files_keys_flags(tmp_path):
     ("scripts/reproduce_point.py", "parse_args", ["data_workers=0"], "--data-workers"),
     ("scripts/reproduce_point.py", "parse_args", ["--seeds", "0,x"], "--seeds"),
     ("scripts/reproduce.py", "parse_drone", ["methods=[momo,dqn]"], "methods"),
+    ("scripts/reproduce.py", "parse_drone", ["--decode", "nearest"], "--decode"),
+    ("scripts/reproduce.py", "parse_drone", ["--viterbi-weight", "nan"], "--viterbi-weight"),
     ("scripts/drone_figures.py", "parse_args", ["--eval", "e", "queries=0"], "--queries"),
     ("scripts/evaluate_trackers.py", "parse_args", ["episodes=0"], "--episodes"),
     ("scripts/analyze.py", "parse_args", ["--checkpoint", "c"], "--dataset"),
