@@ -242,8 +242,9 @@ class TrackerRun:
         log = open_log(self.out, cfg, self.logged_upto)
         start, losses = time.perf_counter(), {}
         # a terminal gets a live bar; a log file a line every 30 s (progress=false: none)
+        world = cfg.env.map if cfg.env.kind == "point" else cfg.env.kind
         bar = tqdm(total=cfg.steps, initial=self.frames, unit="frame", dynamic_ncols=True, file=sys.stderr,
-                   disable=not cfg.progress, desc=f"tracker {cfg.env.map if cfg.env.kind == 'point' else cfg.env.kind}",
+                   disable=not cfg.progress, desc=f"tracker {world}",
                    mininterval=0.5 if sys.stderr.isatty() else 30.0)
         for batch in self.collector:
             losses = self.step(batch) or losses
