@@ -33,7 +33,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import shlex
 import shutil
 import subprocess
@@ -47,7 +46,7 @@ from typing import Any
 from momo_rl.checkpoint import list_checkpoints
 from momo_rl.config import REPO_ROOT, flag_parser, parse_command_line
 from momo_rl.evaluation.behaviour import write_env_report
-from momo_rl.evaluation.config import DECODERS
+from momo_rl.evaluation.config import check_decoding
 from momo_rl.runs import load_script
 
 ENVS = ("drone", "point")
@@ -96,12 +95,7 @@ class DroneConfig(reproduce_point.ReproduceOptions):
         super().validate()
         if self.figure_queries < 1:
             raise ValueError(f"--figure-queries must be >= 1, got {self.figure_queries}")
-        if self.decode not in DECODERS:
-            raise ValueError(f"--decode must be one of {', '.join(DECODERS)}, got {self.decode!r}")
-        if self.knn < 1:
-            raise ValueError(f"--knn must be >= 1, got {self.knn}")
-        if not math.isfinite(self.viterbi_weight) or self.viterbi_weight < 0:
-            raise ValueError(f"--viterbi-weight must be a finite number >= 0, got {self.viterbi_weight}")
+        check_decoding(self.decode, self.knn, self.viterbi_weight)
 
     def decoding_args(self) -> list[str]:
         """evaluate's decoding flags (``eval_args`` comes after them, so a flag there wins)."""

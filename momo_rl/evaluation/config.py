@@ -37,6 +37,16 @@ class EvaluationError(ConfigError):
     """Bad input to ``evaluate``: printed as one clear line, exit status 2."""
 
 
+def check_decoding(decode: str, knn: int, viterbi_weight: float) -> None:
+    """evaluate's decoding flags (also checked by scripts that pass them on), each error naming its flag."""
+    if knn < 1:
+        raise EvaluationError(f"--knn must be >= 1, got {knn}")
+    if decode not in DECODERS:
+        raise EvaluationError(f"--decode must be one of {', '.join(DECODERS)}, got {decode!r}")
+    if not (math.isfinite(viterbi_weight) and viterbi_weight >= 0):
+        raise EvaluationError(f"--viterbi-weight must be a finite number >= 0, got {viterbi_weight}")
+
+
 def parse_deltas(spec: str) -> list[float]:
     """``"0.3"`` → [0.3]; ``"0,0.5,1"`` → [0, 0.5, 1]; ``"0..1"`` → 11 values; ``"0..1:21"`` → 21 values.
 
@@ -162,13 +172,10 @@ class EvaluateConfig:
             )
         if self.max_support is not None and self.max_support < 1:
             raise EvaluationError(f"--max-support must be >= 1, got {self.max_support}")
-        for name in ("queries", "waypoints", "knn", "bootstrap"):
+        for name in ("queries", "waypoints", "bootstrap"):
             if getattr(self, name) < 1:
                 raise EvaluationError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        if self.decode not in DECODERS:
-            raise EvaluationError(f"--decode must be one of {', '.join(DECODERS)}, got {self.decode!r}")
-        if not (math.isfinite(self.viterbi_weight) and self.viterbi_weight >= 0):
-            raise EvaluationError(f"--viterbi-weight must be a finite number >= 0, got {self.viterbi_weight}")
+        check_decoding(self.decode, self.knn, self.viterbi_weight)
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():
