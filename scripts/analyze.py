@@ -4,8 +4,9 @@
         --dataset data/four_obstacles --out results/point/four_obstacles
 
 writes ``OUT/analysis.json`` (deltas, knn_overlap, distance_spearman, procrustes, film_norm_by_delta,
-transition_fro_by_delta, protocol, command) and ``OUT/analysis.png``. An existing analysis.json is kept
-unless ``--overwrite``.
+transition_fro_by_delta, protocol, command) and ``OUT/analysis.png``. ``--routes MAP|FILE`` adds
+``passages``: the critic's log-ratios of the route file's gate crossings at each Δ (``momo_rl.passages``).
+An existing analysis.json is kept unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 
@@ -26,7 +28,9 @@ from momo_rl.checkpoint import CheckpointError, load_representation  # noqa: E40
 from momo_rl.config import flag_parser, git_commit, parse_command_line  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
 from momo_rl.evaluation.cli import parse_deltas  # noqa: E402
+from momo_rl.evaluation.routes import load_routes  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
+from momo_rl.passages import KINDS, PassageProtocol, passage_log_ratios  # noqa: E402
 
 SPLITS = ("held", "train")
 
@@ -44,6 +48,9 @@ class AnalyzeConfig:
     k: int = 10  # neighbours per state for the kNN overlap
     pairs: int = 200_000  # state pairs for the distance Spearman rho
     seed: int = 0
+    # passage log-ratios (momo_rl.passages) of a route file's families: a map name or a YAML path; "" = off
+    routes: str = ""
+    passage_offset: int = 10  # steps either side of a gate crossing
     threads: int = 1
     overwrite: bool = False
 
@@ -67,6 +74,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--k", type=int, help="neighbours per state for the kNN overlap (default 10)")
     p.add_argument("--pairs", type=int, help="state pairs for the distance Spearman ρ (default 200000)")
     p.add_argument("--seed", type=int, help="default 0")
+    p.add_argument("--routes", metavar="MAP|FILE",
+                   help="also the critic's log-ratios of this route file's gate crossings (default: off)")
+    p.add_argument("--passage-offset", type=int, dest="passage_offset",
+                   help="steps either side of a gate crossing (default 10)")
     p.add_argument("--threads", type=int, help="default 1")
     p.add_argument("--overwrite", action="store_true")
     return p
@@ -76,6 +87,21 @@ def parse_args(argv: Sequence[str] | None) -> AnalyzeConfig:
     """The command line (flags, ``--config FILE``, ``key=value``) as a validated :class:`AnalyzeConfig`; an
     unknown key or a bad value is a one-line ``UsageExit`` (status 2)."""
     return parse_command_line(AnalyzeConfig, build_parser(), argv, lambda given: dict(vars(given)), "analyze")
+
+
+def _passages(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, deltas: list[float]
+              ) -> list[dict[str, Any]] | None:
+    """The passage log-ratios of every family of ``cfg.routes`` (None when off)."""
+    if not cfg.routes:
+        return None
+    families = load_routes(cfg.routes)
+    if not families:
+        raise ValueError(f"--routes {cfg.routes}: no route file of that name (configs/routes/)")
+    protocol = PassageProtocol(offset=cfg.passage_offset, seed=cfg.seed)
+    traj = data.traj
+    return [passage_log_ratios(representation, data.td["observation"].float(), traj["start"].numpy(),
+                               traj["length"].numpy(), traj["delta"].numpy(), family, deltas, protocol)
+            for family in families]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -92,6 +118,7 @@ def main(argv: list[str] | None = None) -> int:
         representation = load_representation(cfg.checkpoint, dataset=data)
         start = time.perf_counter()
         result = analyze(representation, data.td["observation"].float(), protocol)
+        passages = _passages(cfg, representation, data, list(protocol.deltas))
     except (ValueError, OSError, CheckpointError) as e:  # bad arguments, data or checkpoint: one line
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -100,11 +127,22 @@ def main(argv: list[str] | None = None) -> int:
                            seconds=round(time.perf_counter() - start, 2))
     flags = argv if argv is not None else sys.argv[1:]
     command = " ".join(["python scripts/analyze.py", *flags])
-    atomic_write_json(out / "analysis.json", result.to_json(command))
+    report = result.to_json(command)
+    if passages is not None:
+        report["passages"] = passages
+    atomic_write_json(out / "analysis.json", report)
     plot_analysis(result, out / "analysis.png", title=f"{representation.kind}: {cfg.checkpoint}")
     far = len(result.deltas) - 1
     print(f"{representation.kind}: kNN overlap Δ0↔Δ{result.deltas[far]:g} {result.knn_overlap[0, far]:.3f}, "
           f"Spearman {result.distance_spearman[0, far]:.3f}, Procrustes {result.procrustes[0, far]:.3f}")
+    for family in passages or []:
+        for kind in KINDS:
+            e = family[kind]
+            contrast = f"contrast r(Δ1) − r(Δ0) {e['contrast']:+.2f} nats" if e["pairs"] else "no crossings"
+            print(f"passages {family['family']}/{kind}: {e['pairs']} crossings, {contrast}")
+        if "risky_minus_safe_contrast" in family:
+            difference = family["risky_minus_safe_contrast"]
+            print(f"passages {family['family']}: risky − safe contrast {difference:+.2f} nats")
     print(f"wrote {out / 'analysis.json'} and {out / 'analysis.png'}")
     return 0
 
