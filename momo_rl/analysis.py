@@ -11,6 +11,10 @@ pairs (Δ_i, Δ_j) tell how the latent geometry deforms:
   two embeddings, each first centred and scaled to unit RMS norm (so a change of overall scale or a
   translation costs nothing; 0 = a rigid motion, √2 = no better than unrelated point clouds).
 
+The scale of ψ_Δ itself, ``latent_mean_square_by_delta`` (the subset's mean ψ² per latent dimension
+at each Δ: the quantity of the norm constraint, here for every state under every Δ, not only under its
+own trajectories' Δ), since the planner is blind to a change of scale and the critic is not.
+
 And two paths over Δ of the conditioning itself: the FiLM generator's output (λ − 1, β over every site:
 its L2 norm is how far the encoder's modulation departs from the identity; 0 for kinds without FiLM) and
 A_Δ (Frobenius norm), each with its first two principal components across the grid.
@@ -69,12 +73,13 @@ class DeformationAnalysis:
     procrustes: np.ndarray
     film_norm_by_delta: np.ndarray
     transition_fro_by_delta: np.ndarray
+    latent_mean_square_by_delta: np.ndarray
     film_pca: np.ndarray
     transition_pca: np.ndarray
     protocol: dict[str, Any] = field(default_factory=dict)
 
     def to_json(self, command: str, digits: int = 5) -> dict[str, Any]:
-        """The ``analysis.json`` schema: the six results, ``protocol`` and ``command``."""
+        """The ``analysis.json`` schema: the seven results, ``protocol`` and ``command``."""
 
         def rounded(a: np.ndarray) -> Any:
             values = np.round(np.asarray(a, dtype=np.float64), digits).astype(object)
@@ -83,7 +88,7 @@ class DeformationAnalysis:
 
         out = {name: rounded(getattr(self, name)) for name in
                ("knn_overlap", "distance_spearman", "procrustes", "film_norm_by_delta",
-                "transition_fro_by_delta")}
+                "transition_fro_by_delta", "latent_mean_square_by_delta")}
         out["deltas"] = [float(d) for d in self.deltas]
         out["protocol"] = self.protocol
         out["command"] = command
@@ -222,6 +227,7 @@ def analyze(representation: nn.Module, obs: Tensor, protocol: AnalysisProtocol |
         procrustes=procrustes_matrix(embeddings),
         film_norm_by_delta=film.norm(dim=-1).numpy(),
         transition_fro_by_delta=torch.linalg.matrix_norm(A).numpy(),
+        latent_mean_square_by_delta=embeddings.square().mean((1, 2)).numpy(),
         film_pca=pca_path(film),
         transition_pca=pca_path(A.flatten(1)),
         protocol={**asdict(protocol), "deltas": deltas, "pairs_used": int(pairs.shape[0]),

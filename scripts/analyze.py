@@ -4,9 +4,9 @@
         --dataset data/four_obstacles --out results/point/four_obstacles
 
 writes ``OUT/analysis.json`` (deltas, knn_overlap, distance_spearman, procrustes, film_norm_by_delta,
-transition_fro_by_delta, protocol, command) and ``OUT/analysis.png``. ``--routes MAP|FILE`` adds
-``passages``: the critic's log-ratios of the route file's gate crossings at each Δ (``momo_rl.passages``).
-An existing analysis.json is kept unless ``--overwrite``.
+transition_fro_by_delta, latent_mean_square_by_delta, protocol, command) and ``OUT/analysis.png``.
+``--routes MAP|FILE`` adds ``passages``: the critic's log-ratios of the route file's gate crossings at
+each Δ (``momo_rl.passages``). An existing analysis.json is kept unless ``--overwrite``.
 """
 
 from __future__ import annotations

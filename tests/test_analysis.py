@@ -29,7 +29,7 @@ from momo_rl.models import ModelConfig, make_representation
 SMALL = dict(width=16, n_blocks=2, film_width=16, film_layers=2, lowrank_width=16)
 PROTOCOL = AnalysisProtocol(n_states=120, k=5, n_pairs=3000, deltas=(0.0, 0.25, 0.5, 0.75, 1.0))
 SCHEMA = {"deltas", "knn_overlap", "distance_spearman", "procrustes", "film_norm_by_delta",
-          "transition_fro_by_delta", "protocol", "command"}
+          "transition_fro_by_delta", "latent_mean_square_by_delta", "protocol", "command"}
 
 
 def _momo_that_modulates(seed: int = 0):
@@ -59,6 +59,9 @@ def test_ivi_is_the_control_every_delta_the_same_geometry():
     fro = result.transition_fro_by_delta
     np.testing.assert_allclose(fro, fro[0]) and np.testing.assert_allclose(fro[0], 2.0)  # A = I₄ at init
     np.testing.assert_array_equal(result.transition_pca, np.zeros((5, 2)))
+    scale = result.latent_mean_square_by_delta
+    assert scale.shape == (5,) and scale[0] > 0
+    np.testing.assert_allclose(scale, scale[0])  # the same ψ at every Δ
 
 
 def test_momo_with_modulating_film_deforms_its_latent_space():
@@ -72,6 +75,7 @@ def test_momo_with_modulating_film_deforms_its_latent_space():
     assert result.distance_spearman.min() < 0.9
     assert (result.film_norm_by_delta > 0).all()
     assert np.ptp(result.transition_fro_by_delta) > 0 and np.abs(result.film_pca).max() > 0
+    assert np.ptp(result.latent_mean_square_by_delta) > 0  # FiLM moves ψ's scale too
 
 
 def test_fresh_momo_has_identity_film_so_no_deformation():
