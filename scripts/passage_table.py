@@ -79,6 +79,7 @@ def critic_entry(analysis_dir: Path) -> dict[str, Any]:
     far = len(analysis["deltas"]) - 1
     return {"checkpoint": analysis["protocol"].get("checkpoint"), "analysis_command": analysis["command"],
             "deltas": analysis["deltas"], "knn_overlap_first_last": analysis["knn_overlap"][0][far],
+            "latent_mean_square_by_delta": analysis.get("latent_mean_square_by_delta"),
             "families": families}
 
 

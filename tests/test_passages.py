@@ -164,6 +164,8 @@ def _check_passage_table(tmp_path: Path, routes: Path, x: float, capsys) -> None
     assert table["command"].startswith("python scripts/passage_table.py --map synthetic")
     row = table["variants"]["ivi"]
     assert row["families"]["line"]["risky"]["contrast"] == 0.0 and row["knn_overlap_first_last"] == 1.0
+    scale = row["latent_mean_square_by_delta"]
+    assert len(scale) == 2 and scale[0] == scale[1] > 0  # IvI: one ψ at every Δ
     assert row["plans"]["waypoints_near_risky_gate"] == [1.0, 0.0] and row["plans"]["seeds"] == ["seed0"]
     assert table["variants"]["both"]["plans"]["waypoints_near_risky_gate"] == [0.5, 0.5]  # seeds pooled
     assert "| ivi | line |" in capsys.readouterr().out
