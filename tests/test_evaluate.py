@@ -179,6 +179,13 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     np.testing.assert_allclose(plans["momo/seed0/costs"], recomputed, rtol=1e-6)  # float32 recompute
     mean_at_0 = metrics["methods"]["momo"]["seeds"][0]["cost_by_delta"]["0"]["mean"]
     assert mean_at_0 == pytest.approx(recomputed[:, 0].mean())
+    # path risk of the route plans, where a route choice exists; IvI's is flat (the control)
+    route_cvar = plans["momo/seed0/route_path_cvar"]
+    assert route_cvar.shape == (plans["momo/seed0/route_plans"].shape[0], 5)
+    routes = metrics["methods"]["momo"]["seeds"][0]["routes"]
+    assert routes["path_cvar_by_delta"]["0"] == pytest.approx(route_cvar[:, 0].mean())
+    assert metrics["methods"]["ivi"]["seeds"][0]["routes"]["path_delta_c"] == 0.0
+    assert "path_cvar_rho" in metrics["methods"]["retrieval"]["seeds"][0]["routes"]
     # Decoded waypoints are held-out states: every one of them is a row of the support.
     held = load_dataset(workspace["data"], "held").td["observation"].numpy()
     rows = {tuple(r) for r in held}

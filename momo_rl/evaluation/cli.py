@@ -512,6 +512,8 @@ def _save_plans(out: Path, results: dict[str, list[Any]], queries: Any, deltas: 
             if r.route_plans is not None:
                 arrays[f"{name}/seed{i}/route_plans"] = r.route_plans
                 arrays[f"{name}/seed{i}/route_labels"] = r.route_labels
+            if r.route_path is not None:
+                arrays[f"{name}/seed{i}/route_path_cvar"] = r.route_path["path_cvar"]
     np.savez_compressed(out / "plans.npz", **arrays)
 
 

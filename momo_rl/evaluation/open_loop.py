@@ -33,7 +33,8 @@ class MethodResult:
     """One training seed of one method: plans [Q, K, n, obs_dim] on the Δ grid, their waypoint costs
     [Q, K] (the paper's), path statistics ``path`` (``momo_rl.evaluation.paths``: each [Q, K]), the
     waypoint SSE [Q] at each query's own Δ (and those plans [Q, n, obs_dim]); on maps with route queries
-    their plans [R, K, n, obs_dim] and route labels [R, K] ("risky" | "safe" | "other")."""
+    their plans [R, K, n, obs_dim], route labels [R, K] ("risky" | "safe" | "other") and path statistics
+    ``route_path`` (each [R, K])."""
 
     name: str
     kind: str
@@ -45,6 +46,7 @@ class MethodResult:
     path: dict[str, np.ndarray] = field(default_factory=dict)
     route_plans: np.ndarray | None = None
     route_labels: np.ndarray | None = None
+    route_path: dict[str, np.ndarray] | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
@@ -199,6 +201,7 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
                            torch.zeros(len(start), device=setup.device), np.zeros(len(start)), setup.seed, 0)
         result.route_plans = plan_on_grid(planner, route_q, setup.deltas)
         result.route_labels = label_routes(setup.routes, result.route_plans, setup.plan_index)
+        result.route_path = plan_paths(setup, route_q.start, result.route_plans, route_q.goal)
     return result
 
 
@@ -226,8 +229,18 @@ def seed_metrics(setup: OpenLoopSetup, r: MethodResult, reference: np.ndarray | 
     if r.route_labels is not None:
         m["routes"] = route_summary(r.route_labels, list(setup.deltas))
         m["route_change_frac"] = m["routes"]["route_change_frac"]
+        if r.route_path is not None:  # path risk where a route choice exists: the route queries'
+            m["routes"].update(route_path_risk(setup, r.route_path["path_cvar"]))
     m["checkpoint"] = r.source
     return m
+
+
+def route_path_risk(setup: OpenLoopSetup, path_cvar: np.ndarray) -> dict[str, Any]:
+    """Path-CVaR ρ and ΔC (with CIs over route queries) and the mean path CVaR per Δ of the route plans."""
+    s = summarize_costs(path_cvar, setup.deltas, n_boot=setup.n_boot, seed=setup.seed)
+    return {"path_cvar_rho": s["spearman_rho"], "path_cvar_rho_ci": s["spearman_rho_ci"],
+            "path_delta_c": s["delta_c"], "path_delta_c_ci": s["delta_c_ci"],
+            "path_cvar_by_delta": _by_delta(path_cvar, setup.deltas)}
 
 
 def _by_delta(values: np.ndarray, deltas: Sequence[float]) -> dict[str, float]:
@@ -301,6 +314,7 @@ def retrieval_result(setup: OpenLoopSetup, ivi_result: MethodResult) -> MethodRe
         start, goal = route_observations(setup.routes, plans.shape[-1], setup.plan_index)
         result.route_plans = repair(start, goal, ivi_result.route_plans)
         result.route_labels = label_routes(setup.routes, result.route_plans, setup.plan_index)
+        result.route_path = plan_paths(setup, start, result.route_plans, goal)
     return result
 
 
