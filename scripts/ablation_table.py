@@ -32,7 +32,7 @@ from momo_rl.io import merge_json, read_json_to_merge  # noqa: E402
 
 ROW_KEYS = ("path_cvar_rho", "path_cvar_rho_ci", "path_cvar_rho_seed_mean", "path_delta_c", "waypoint_rho",
             "waypoint_delta_c", "sse_ratio", "leg_collision_frac", "route_change_frac", "safe_route_frac",
-            "risky_route_frac")
+            "risky_route_frac", "route_path_delta_c", "route_path_cvar_by_delta")
 
 
 @dataclass

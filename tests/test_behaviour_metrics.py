@@ -152,3 +152,28 @@ def test_every_route_file_loads_and_draws_its_queries_on_its_map(path):
     queries = sample_route_queries(families, map_geometry(grid_map).clearance, seed=0)
     assert len(queries) == sum(f.queries for f in families)
     assert grid_map.is_free(queries.start).all() and grid_map.is_free(queries.goal).all()
+
+
+def test_route_path_risk_is_averaged_over_seeds_and_null_for_older_evaluations():
+    from momo_rl.evaluation.behaviour import method_entry
+
+    def seed(curve: dict[str, float], delta_c: float) -> dict:
+        routes = {"safe_route_frac": {"0": 1.0, "1": 0.0}, "risky_route_frac": {"0": 0.0, "1": 1.0},
+                  "path_cvar_by_delta": curve, "path_delta_c": delta_c, "path_cvar_rho": 1.0}
+        return {"path_cvar_rho": 1.0, "path_delta_c": 0.1, "spearman_rho": 1.0, "route_change_frac": 1.0,
+                "routes": routes}
+
+    averaged = {"path_cvar": {"spearman_rho": 1.0, "delta_c": 0.1, "r_norm": 1.0},
+                "waypoint_cost": {"spearman_rho": 1.0, "delta_c": 1.0}}
+    summary = {"plans_with_collision_frac": 0.0, "leg_collision_frac": 0.0, "route_change_frac": 1.0}
+    m = {"seed_averaged": averaged, "summary": summary,
+         "seeds": [seed({"0": 0.2, "1": 0.6}, 0.4), seed({"0": 0.4, "1": 0.6}, 0.2)]}
+    row = method_entry(m, None, "momo")
+    assert row["route_path_cvar_by_delta"] == {"0": pytest.approx(0.3), "1": pytest.approx(0.6)}
+    assert row["route_path_delta_c"] == pytest.approx(0.3) and row["seeds"][1]["route_path_delta_c"] == 0.2
+    for s in m["seeds"]:  # an evaluation made before route path risk was stored
+        for key in ("path_cvar_by_delta", "path_delta_c", "path_cvar_rho"):
+            del s["routes"][key]
+    older = method_entry(m, None, "momo")
+    assert older["route_path_cvar_by_delta"] is None and older["route_path_delta_c"] is None
+    assert older["safe_route_frac"] == {"0": 1.0, "1": 0.0}

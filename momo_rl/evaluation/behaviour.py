@@ -5,12 +5,15 @@
     {method: {"path_cvar_rho", "path_delta_c", "path_r_norm", "waypoint_rho", "waypoint_delta_c",
               "sse_ratio", "leg_collision_frac", "plans_with_collision_frac", "route_change_frac",
               "safe_route_frac": {"0": .., "1": ..}, "safe_route_frac_by_delta",
-              "risky_route_frac": {"0": .., "1": ..}, "seeds": [..],
+              "risky_route_frac": {"0": .., "1": ..}, "route_path_cvar_by_delta", "route_path_delta_c",
+              "seeds": [..],
               "closed_loop": {tracker: {layer: {"spearman_delta_cvar", "min_success",
               "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}
 
 (``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own;
-the route fields are null where the env has no route families, e.g. the Drone).
+``route_path_*``: the path CVaR of the route plans, where a route choice exists, averaged over seeds;
+the route fields are null where the env has no route families, e.g. the Drone, or for evaluations made
+before they were stored).
 :func:`behaviour_markdown` renders ``{env: that}``; :func:`write_env_report` writes one env's
 ``summary.json`` / ``summary.md`` / ``provenance.json`` (the paper's table, :mod:`~momo_rl.evaluation.report`)
 and ``behaviour.json`` / ``behaviour.md`` from one metrics.json.
@@ -79,13 +82,15 @@ def _seed_entry(s: Mapping[str, Any]) -> dict[str, Any]:
         "waypoint_rho": s.get("spearman_rho"),
         "route_change_frac": s.get("route_change_frac"),
         "safe_route_frac": _at_ends(s["routes"]["safe_route_frac"]) if s.get("routes") else None,
+        "route_path_cvar_rho": (s.get("routes") or {}).get("path_cvar_rho"),
+        "route_path_delta_c": (s.get("routes") or {}).get("path_delta_c"),
     }
 
 
 def _route_share_by_delta(m: Mapping[str, Any], label: str) -> dict[str, float] | None:
-    """The share of route queries on route ``label`` (``safe_route_frac`` ...) per Δ, averaged over the
-    training seeds like route_change_frac; None where the env has no route families."""
-    shares = [s["routes"][label] for s in m["seeds"] if s.get("routes")]
+    """A per-Δ quantity of the route queries (``safe_route_frac`` ..., or their mean ``path_cvar_by_delta``),
+    averaged over the training seeds like route_change_frac; None where no seed has it."""
+    shares = [s["routes"][label] for s in m["seeds"] if label in (s.get("routes") or {})]
     return {d: float(np.mean([r[d] for r in shares])) for d in shares[0]} if shares else None
 
 
@@ -112,6 +117,8 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
         "safe_route_frac_by_delta": safe,
         # the short risky passage's share at Δ = 0 / 1 (the route maps' bar asks for it at Δ = 1)
         "risky_route_frac": _at_ends(_route_share_by_delta(m, "risky_route_frac")),
+        "route_path_cvar_by_delta": _route_share_by_delta(m, "path_cvar_by_delta"),
+        "route_path_delta_c": _mean([(s.get("routes") or {}).get("path_delta_c") for s in m["seeds"]]),
         "seeds": [_seed_entry(s) for s in m["seeds"]],
         "closed_loop": closed_loop_entry(closed, name),
     }
