@@ -92,8 +92,8 @@ def passage_pairs(positions: np.ndarray, starts: np.ndarray, lengths: np.ndarray
     for e in np.sort(order):
         s0, n = int(starts[e]), int(lengths[e])
         path = positions[s0 : s0 + n]
-        for kind, gates in (("risky", family.risky), ("safe", family.safe)):
-            for t in crossing_steps(path, gates):
+        for kind in KINDS:
+            for t in crossing_steps(path, getattr(family, kind)):
                 if t - k >= 0 and t + k < n:
                     found[kind].append((s0 + int(t) - k, s0 + int(t) + k, float(labels[e])))
     out = {}
@@ -109,10 +109,10 @@ def log_ratios(representation: nn.Module, anchor: Tensor, future: Tensor, negati
     (float64): whether Δ moves the pair's own score (the latent geometry between s and s⁺) or the anchor's
     normaliser (how close ψ_Δ(s) lies to the states at large)."""
     energy, normaliser = np.zeros((2, len(deltas), anchor.shape[0]))
+    d = int(representation.latent_dim)
     with torch.no_grad():
         for i, delta in enumerate(deltas):
             psi = representation.encoder_at(float(delta))
-            d = int(representation.latent_dim)
             A = representation.transition(torch.tensor(float(delta))).reshape(d, d)
             phi = psi(anchor).double() @ A.double().T
             energy[i] = (-0.5 * (phi - psi(future).double()).square().sum(-1)).cpu().numpy()
@@ -141,15 +141,16 @@ def passage_log_ratios(representation: nn.Module, obs: Tensor, starts: Any, leng
     for kind, p in pairs.items():
         entry: dict[str, Any] = {"pairs": int(len(p.anchor))}
         if len(p.anchor):
-            f, c = log_ratios(representation, obs[p.anchor].float(), obs[p.future].float(), negatives, deltas)
-            r = f - c
+            score, normaliser = log_ratios(representation, obs[p.anchor].float(), obs[p.future].float(),
+                                           negatives, deltas)
+            r = score - normaliser
             contrast = r[-1] - r[0]
             counts = np.histogram(p.label, bins=LABEL_BINS, range=(0.0, 1.0))[0]
             entry.update(label_mean=round(float(p.label.mean()), 4),
-                         label_share_by_bin=[round(float(c) / len(p.label), 4) for c in counts],
+                         label_share_by_bin=[round(float(n) / len(p.label), 4) for n in counts],
                          log_ratio_by_delta=[round(float(v), 4) for v in r.mean(1)],
-                         score_by_delta=[round(float(v), 4) for v in f.mean(1)],
-                         normaliser_by_delta=[round(float(v), 4) for v in c.mean(1)],
+                         score_by_delta=[round(float(v), 4) for v in score.mean(1)],
+                         normaliser_by_delta=[round(float(v), 4) for v in normaliser.mean(1)],
                          contrast=round(float(contrast.mean()), 4),
                          share_contrast_positive=round(float((contrast > 0).mean()), 4))
         result[kind] = entry

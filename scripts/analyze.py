@@ -89,8 +89,8 @@ def parse_args(argv: Sequence[str] | None) -> AnalyzeConfig:
     return parse_command_line(AnalyzeConfig, build_parser(), argv, lambda given: dict(vars(given)), "analyze")
 
 
-def _passages(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, deltas: list[float]
-              ) -> list[dict[str, Any]] | None:
+def _passages(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, obs: torch.Tensor,
+              deltas: list[float]) -> list[dict[str, Any]] | None:
     """The passage log-ratios of every family of ``cfg.routes`` (None when off)."""
     if not cfg.routes:
         return None
@@ -99,7 +99,7 @@ def _passages(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, de
         raise ValueError(f"--routes {cfg.routes}: no route file of that name (configs/routes/)")
     protocol = PassageProtocol(offset=cfg.passage_offset, seed=cfg.seed)
     traj = data.traj
-    return [passage_log_ratios(representation, data.td["observation"].float(), traj["start"].numpy(),
+    return [passage_log_ratios(representation, obs, traj["start"].numpy(),
                                traj["length"].numpy(), traj["delta"].numpy(), family, deltas, protocol)
             for family in families]
 
@@ -117,8 +117,9 @@ def main(argv: list[str] | None = None) -> int:
         data = load_dataset(cfg.dataset, split=cfg.split)
         representation = load_representation(cfg.checkpoint, dataset=data)
         start = time.perf_counter()
-        result = analyze(representation, data.td["observation"].float(), protocol)
-        passages = _passages(cfg, representation, data, list(protocol.deltas))
+        obs = data.td["observation"].float()  # one float copy of the split, for both analyses
+        result = analyze(representation, obs, protocol)
+        passages = _passages(cfg, representation, data, obs, list(protocol.deltas))
     except (ValueError, OSError, CheckpointError) as e:  # bad arguments, data or checkpoint: one line
         print(f"error: {e}", file=sys.stderr)
         return 2

@@ -31,7 +31,7 @@ from momo_rl.cli_errors import run_cli  # noqa: E402
 from momo_rl.config import flag_parser, list_flags, parse_command_line  # noqa: E402
 from momo_rl.evaluation.routes import load_routes  # noqa: E402
 from momo_rl.io import merge_json, read_json_to_merge  # noqa: E402
-from momo_rl.passages import waypoints_near_gates  # noqa: E402
+from momo_rl.passages import KINDS, waypoints_near_gates  # noqa: E402
 
 
 @dataclass
@@ -74,7 +74,7 @@ def critic_entry(analysis_dir: Path) -> dict[str, Any]:
     keep = ("pairs", "label_mean", "contrast", "share_contrast_positive", "log_ratio_by_delta",
             "score_by_delta", "normaliser_by_delta")
     families = {f["family"]: {"risky_minus_safe_contrast": f.get("risky_minus_safe_contrast"),
-                              **{kind: {k: f[kind].get(k) for k in keep} for kind in ("risky", "safe")}}
+                              **{kind: {k: f[kind].get(k) for k in keep} for kind in KINDS}}
                 for f in analysis["passages"]}
     far = len(analysis["deltas"]) - 1
     return {"checkpoint": analysis["protocol"].get("checkpoint"), "analysis_command": analysis["command"],
@@ -131,7 +131,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     families = load_routes(cfg.routes or cfg.map)
     if not families:
         raise ValueError(f"no route file for {cfg.routes or cfg.map!r} (configs/routes/)")
-    gates = {kind: np.concatenate([getattr(f, kind) for f in families]) for kind in ("risky", "safe")}
+    gates = {kind: np.concatenate([getattr(f, kind) for f in families]) for kind in KINDS}
     table = {}
     for v in cfg.variants:
         name = v.split("=", 1)[0]
