@@ -391,9 +391,14 @@ class MoMoPlanner(TensorDictModule):
     ) -> tuple[Tensor, Tensor]:
         """Tensor form: (waypoints [..., n, obs_dim], latents [..., n, d_z]); a float Δ applies to all;
         ``n_waypoints`` overrides the planner's n for this call."""
-        pref = torch.as_tensor(preference, dtype=observation.dtype, device=observation.device)
-        if pref.dim() == 0:
-            if math.isnan(float(pref)):
-                check_delta(pref)
-            pref = pref.expand(observation.shape[:-1])
-        return self.planner(observation, goal, pref, n_waypoints)
+        return self.planner(observation, goal, expand_preference(preference, observation), n_waypoints)
+
+
+def expand_preference(preference: Tensor | float, observation: Tensor) -> Tensor:
+    """A planner's preference as a tensor on the observations' device: a float Δ applies to every query."""
+    pref = torch.as_tensor(preference, dtype=observation.dtype, device=observation.device)
+    if pref.dim() == 0:
+        if math.isnan(float(pref)):
+            check_delta(pref)
+        pref = pref.expand(observation.shape[:-1])
+    return pref

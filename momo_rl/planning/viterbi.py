@@ -45,13 +45,16 @@ def transition_log_likelihood(prev: Tensor, nxt: Tensor, A: Tensor, kappa: float
     return -0.5 / kappa * diff.square().sum(-1)
 
 
+def transition_energy(prev: Tensor, nxt: Tensor, A: Tensor, kappa: float) -> Tensor:
+    """−log N(nxt; κ A prev, κ I) up to a constant, pair by pair: prev, nxt [..., d] → [...] (≥ 0)."""
+    return 0.5 / kappa * (nxt - kappa * prev @ A.mT).square().sum(-1)
+
+
 def sequence_log_likelihood(z0: Tensor, zg: Tensor, sequence: Tensor, A: Tensor, c: float) -> Tensor:
     """The chain's log-likelihood −(1/2κ) Σ ‖x_t − κ A x_{t−1}‖² (no constant) of sequence [..., n, d]
     between z0 and zg [..., d]: [...]."""
-    kappa = _kappa(c)
     chain = torch.cat([z0.unsqueeze(-2), sequence, zg.unsqueeze(-2)], dim=-2)
-    diff = chain[..., 1:, :] - kappa * chain[..., :-1, :] @ A.mT
-    return -0.5 / kappa * diff.square().sum((-1, -2))
+    return -transition_energy(chain[..., :-1, :], chain[..., 1:, :], A, _kappa(c)).sum(-1)
 
 
 def viterbi_path(z0: Tensor, zg: Tensor, candidates: Tensor, A: Tensor, c: float,

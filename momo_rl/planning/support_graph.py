@@ -1,0 +1,309 @@
+"""Planning over the support graph: the cheapest chain of held-out states under the model at Δ.
+
+The Gauss-Markov posterior mean is a linear map of the two ends (:mod:`momo_rl.planning.gauss_markov`):
+it cannot choose between two ways round an obstacle, it can only interpolate between ψ_Δ(start) and
+ψ_Δ(goal). Measured on the Point maps, a representation whose critic does tell the risky passage from the
+detour still gets plans through the passage, because the chain reads a passage that is improbable under Δ
+as *far*, not as *avoided* (docs/experiments.md, "The critic at the passages").
+
+Here the same model scores whole routes instead. The held-out states form a graph:
+
+* **nodes**: every ``stride``-th state of each held-out trajectory (and its last state);
+* **trajectory edges**: consecutive nodes of one trajectory, transitions the world really made;
+* **stitch edges**: each node to its ``stitch_k`` nearest nodes within ``stitch_radius`` in position, so
+  pieces of different trajectories join (a radius below the thinnest wall keeps stitches off walls).
+
+Each directed edge s → s' costs the latent chain's energy at the queried Δ,
+
+    e_Δ(s, s') = ‖ψ_Δ(s') − κ A_Δ ψ_Δ(s)‖² / (2κ),   κ = c / (c + 1),
+
+the negative log of the chain's transition N(κ A_Δ z, κ I)
+(:func:`~momo_rl.planning.viterbi.transition_energy`). The start and goal join the graph through their
+``endpoint_k`` nearest nodes in position, and Dijkstra gives the chain of least energy. Its ``n``
+waypoints are nodes at equal arclength along it. Only the model (ψ_Δ, A_Δ, c), the support's states and
+their trajectory order enter, never the support's Δ labels; a Δ-free model (IvI) gets the same plan at
+every Δ, which is the control.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+from scipy.spatial import cKDTree
+from tensordict.nn import TensorDictModule
+from torch import Tensor, nn
+
+from momo_rl.planning.cache import LRUCache
+from momo_rl.planning.gauss_markov import _kappa
+from momo_rl.planning.planner import REPRESENTATION_ATTRIBUTES, check_positions, expand_preference
+from momo_rl.planning.viterbi import transition_energy
+from momo_rl.preference import check_delta, delta_key
+
+__all__ = ["GraphConfig", "GraphPlanner", "SupportGraph", "SupportGraphPlanner"]
+
+EMBED_CHUNK = 65536  # support rows per encoder call
+
+
+@dataclass(frozen=True)
+class GraphConfig:
+    """How the support graph is built (module docstring); defaults chosen on the Point maps (0.5 m cells)."""
+
+    stride: int = 5  # keep every stride-th state of a trajectory as a node
+    stitch_k: int = 8  # stitch edges per node, to its nearest nodes in position ...
+    stitch_radius: float = 0.25  # ... no farther than this (metres: below the thinnest wall)
+    endpoint_k: int = 8  # nodes the start and the goal connect to
+    queries_per_search: int = 8  # Dijkstra sources per call (bounds its [sources, nodes] arrays)
+
+    def validate(self) -> None:
+        for name in ("stride", "stitch_k", "endpoint_k", "queries_per_search"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"GraphConfig.{name} must be a positive int, got {value!r}")
+        if not (isinstance(self.stitch_radius, int | float) and math.isfinite(self.stitch_radius)
+                and self.stitch_radius > 0):
+            raise ValueError(f"GraphConfig.stitch_radius must be a finite number > 0, "
+                             f"got {self.stitch_radius!r}")
+
+
+def _node_rows(episode: np.ndarray, stride: int) -> np.ndarray:
+    """Support rows kept as nodes: every stride-th row of each run of one episode, and the run's last."""
+    new_run = np.r_[True, episode[1:] != episode[:-1]]
+    run_start = np.maximum.accumulate(np.where(new_run, np.arange(len(episode)), 0))
+    last = np.r_[episode[1:] != episode[:-1], True]
+    return np.flatnonzero(((np.arange(len(episode)) - run_start) % stride == 0) | last)
+
+
+class SupportGraph:
+    """The graph's structure (nodes, positions, directed edges); its costs depend on Δ and are made per Δ.
+
+    support_obs [M, obs_dim], support_episode [M]: the held-out states in trajectory order, whole
+    trajectories only (each episode's rows contiguous and consecutive in time). ``position_dims``: the
+    observation dims that are a position (stitching and waypoint spacing are in these).
+    """
+
+    def __init__(self, support_obs: Tensor, support_episode: Tensor | np.ndarray,
+                 position_dims: Sequence[int] = (0, 1), config: GraphConfig | None = None) -> None:
+        self.config = config or GraphConfig()
+        self.config.validate()
+        episode = np.asarray(torch.as_tensor(support_episode).reshape(-1).cpu())
+        if support_obs.dim() != 2 or episode.shape[0] != support_obs.shape[0] or episode.shape[0] < 2:
+            raise ValueError(f"support_episode must have shape [{support_obs.shape[0]}] (one per support "
+                             f"row, M >= 2), got {tuple(episode.shape)}")
+        dims = list(position_dims)
+        if not dims or not all(0 <= d < support_obs.shape[1] for d in dims):
+            raise ValueError(f"position_dims {dims} must index the observation's {support_obs.shape[1]} dims")
+        if np.count_nonzero(np.r_[True, episode[1:] != episode[:-1]]) != np.unique(episode).size:
+            raise ValueError("support rows of one episode must be contiguous (whole trajectories, in order)")
+        self.position_dims = dims
+        self.rows = torch.as_tensor(_node_rows(episode, self.config.stride))
+        self.positions = support_obs[self.rows][:, dims].cpu().double().numpy()
+        self.tree = cKDTree(self.positions)
+        self.src, self.dst = self._edges(episode[self.rows.numpy()])
+
+    def __len__(self) -> int:
+        return int(self.rows.shape[0])
+
+    def _edges(self, node_episode: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n, k = len(node_episode), min(self.config.stitch_k, len(node_episode) - 1)
+        along = np.flatnonzero(node_episode[:-1] == node_episode[1:])
+        dist, near = self.tree.query(self.positions, k=k + 1, distance_upper_bound=self.config.stitch_radius)
+        ok = np.isfinite(dist[:, 1:]) & (near[:, 1:] != np.arange(n)[:, None])
+        src = np.concatenate([along, np.repeat(np.arange(n), k)[ok.reshape(-1)]])
+        dst = np.concatenate([along + 1, near[:, 1:][ok]])
+        pairs = np.unique(src.astype(np.int64) * n + dst)  # a stitch may repeat a trajectory edge
+        return pairs // n, pairs % n
+
+    def nearest(self, positions: np.ndarray) -> np.ndarray:
+        """Indices [Q, endpoint_k] of the nodes nearest to positions [Q, len(position_dims)]."""
+        k = min(self.config.endpoint_k, len(self))
+        _, idx = self.tree.query(positions, k=k)
+        return np.asarray(idx).reshape(len(positions), k)
+
+
+def _check_representation(representation: nn.Module) -> None:
+    missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
+    if missing:
+        raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+    if representation.plans_by != "gauss_markov" or representation.state_augmented:
+        raise ValueError(f"the support graph needs a representation with a latent chain and no Δ in its "
+                         f"input (MoMo, IvI), got kind {representation.kind!r}")
+
+
+class GraphPlanner(nn.Module):
+    """The support-graph planner as a plain module: ``forward(observation, goal, preference) ->
+    (waypoints, latents)``, the call of :class:`~momo_rl.planning.planner.LatentPlanner`.
+
+    representation: MoMo or IvI; support_obs [M, obs_dim] and support_episode [M]: whole held-out
+    trajectories in order (the queries' own excluded by the caller). Waypoints are support states;
+    latents are their ψ_Δ. ``grid_map``: when given, starts and goals off the map or inside obstacles are
+    rejected. Per Δ the support's embedding is cached (``cache_size`` values of Δ).
+    """
+
+    def __init__(self, representation: nn.Module, support_obs: Tensor, support_episode: Tensor | np.ndarray,
+                 n_waypoints: int = 12, position_dims: Sequence[int] = (0, 1),
+                 config: GraphConfig | None = None, grid_map: Any | None = None, cache_size: int = 16,
+                 device: torch.device | str | None = None) -> None:
+        super().__init__()
+        _check_representation(representation)
+        support_obs = torch.as_tensor(support_obs)
+        if support_obs.dim() != 2 or support_obs.shape[1] != int(representation.obs_dim):
+            raise ValueError(f"support_obs must have shape [M, {representation.obs_dim}] to match the "
+                             f"representation, got {tuple(support_obs.shape)}")
+        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 1:
+            raise ValueError(f"n_waypoints must be a positive int, got {n_waypoints!r}")
+        if device is None:
+            device = next(iter(representation.parameters()), support_obs).device
+        self.representation = representation.to(device)
+        self.graph = SupportGraph(support_obs, support_episode, position_dims, config)
+        self.register_buffer("node_obs", support_obs[self.graph.rows].to(device, torch.float32))
+        self.n_waypoints = n_waypoints
+        self.grid_map = grid_map
+        self.kappa = _kappa(float(representation.norm_target))
+        self._latents: LRUCache[float | None, tuple[Tensor, Tensor]] = LRUCache(cache_size)
+
+    def clear_cache(self) -> None:
+        """Forget the per-Δ embeddings (after changing the representation's weights)."""
+        self._latents.clear()
+
+    def model_at(self, delta: float) -> tuple[Tensor, Tensor, Any]:
+        """(ψ_Δ of the nodes [N, d] float64, A_Δ [d, d] float64, ψ_Δ as a function) at ``delta``."""
+        rep = self.representation
+        key = delta_key(delta) if rep.conditioned else None
+        d_t = None if key is None else torch.tensor(key, dtype=torch.float32, device=self.node_obs.device)
+        encode = (lambda obs: rep.encode(obs, d_t)) if d_t is None or not hasattr(rep, "encoder_at") \
+            else rep.encoder_at(d_t)
+
+        def make() -> tuple[Tensor, Tensor]:
+            with torch.no_grad():
+                z = torch.cat([encode(chunk) for chunk in self.node_obs.split(EMBED_CHUNK)]).double()
+                A = rep.transition(d_t).detach().double().reshape(z.shape[1], z.shape[1])
+            return z, A
+
+        z, A = self._latents.get_or_make(key, make)
+        return z, A, encode
+
+    def _costs(self, z: Tensor, A: Tensor, z0: Tensor, zg: Tensor, s_near: np.ndarray, g_near: np.ndarray
+               ) -> csr_matrix:
+        """The graph at one Δ with every query's start (node N + q) and goal (node N + Q + q) joined."""
+        n, q = len(self.graph), z0.shape[0]
+        src, dst = self.graph.src, self.graph.dst
+        edges = transition_energy(z[torch.as_tensor(src)], z[torch.as_tensor(dst)], A, self.kappa)
+        s_rows = np.repeat(np.arange(q), s_near.shape[1])
+        g_rows = np.repeat(np.arange(q), g_near.shape[1])
+        from_start = transition_energy(z0[torch.as_tensor(s_rows)], z[torch.as_tensor(s_near.reshape(-1))],
+                                       A, self.kappa)
+        to_goal = transition_energy(z[torch.as_tensor(g_near.reshape(-1))], zg[torch.as_tensor(g_rows)],
+                                    A, self.kappa)
+        rows = np.concatenate([src, n + s_rows, g_near.reshape(-1)])
+        cols = np.concatenate([dst, s_near.reshape(-1), n + q + g_rows])
+        # a zero-energy edge is still an edge: keep every weight above 0
+        weights = torch.cat([edges, from_start, to_goal]).cpu().numpy() + 1e-12
+        return csr_matrix((weights, (rows, cols)), shape=(n + 2 * q, n + 2 * q))
+
+    def _paths(self, graph: csr_matrix, q: int) -> list[np.ndarray]:
+        """Node sequences (start and goal left out) of the cheapest chains, one per query."""
+        n, step = len(self.graph), self.graph.config.queries_per_search
+        paths: list[np.ndarray] = []
+        for first in range(0, q, step):
+            sources = n + np.arange(first, min(first + step, q))
+            dist, pred = dijkstra(graph, directed=True, indices=sources, return_predecessors=True)
+            for row, source in enumerate(sources):
+                goal = source + q
+                if not np.isfinite(dist[row, goal]):
+                    raise ValueError(f"query {source - n}: its goal is not reachable from its start in the "
+                                     "support graph (raise GraphConfig.stitch_radius or stitch_k)")
+                node, path = int(pred[row, goal]), []
+                while node != source:
+                    path.append(node)
+                    node = int(pred[row, node])
+                paths.append(np.asarray(path[::-1], dtype=np.int64))
+        return paths
+
+    def _waypoint_nodes(self, path: np.ndarray, start: np.ndarray, goal: np.ndarray, n: int) -> np.ndarray:
+        """n nodes of a path at equal arclength fractions k/(n+1) of start → path → goal."""
+        points = np.concatenate([start[None], self.graph.positions[path], goal[None]])
+        arc = np.r_[0.0, np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))]
+        at = arc[-1] * np.arange(1, n + 1) / (n + 1)
+        return path[(np.searchsorted(arc[1:-1], at)).clip(0, len(path) - 1)]
+
+    def plan_nodes(self, start: Tensor, goal: Tensor, delta: float, n: int) -> tuple[np.ndarray, Tensor]:
+        """Waypoint nodes [Q, n] and their ψ_Δ [Q, n, d] for starts and goals [Q, obs_dim] at one Δ."""
+        z, A, encode = self.model_at(delta)
+        with torch.no_grad():
+            ends = encode(torch.cat([start, goal]).to(self.node_obs)).double()
+        z0, zg = ends.split(start.shape[0])
+        dims = self.graph.position_dims
+        s_pos, g_pos = start[:, dims].cpu().double().numpy(), goal[:, dims].cpu().double().numpy()
+        graph = self._costs(z, A, z0, zg, self.graph.nearest(s_pos), self.graph.nearest(g_pos))
+        paths = self._paths(graph, start.shape[0])
+        nodes = np.stack([self._waypoint_nodes(p, s, g, n) for p, s, g in zip(paths, s_pos, g_pos)])
+        return nodes, z[torch.as_tensor(nodes)]
+
+    def _checked_query(self, observation: Tensor, goal: Tensor, preference: Tensor) -> Tensor:
+        """The preference [Q] on the CPU once shapes, Δ in [0, 1] and the ends' positions are checked."""
+        obs_dim = self.node_obs.shape[1]
+        if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
+            raise ValueError(f"observation and goal must both have shape [..., {obs_dim}], got "
+                             f"{tuple(observation.shape)} and {tuple(goal.shape)}")
+        batch = observation.shape[:-1]
+        preference = torch.as_tensor(preference)
+        if preference.shape == (*batch, 1):
+            preference = preference.squeeze(-1)
+        if preference.shape != batch:
+            raise ValueError(f"preference must have shape {list(batch)} or {[*batch, 1]} to match the "
+                             f"observations, got {list(preference.shape)}")
+        check_delta(preference)
+        if self.grid_map is not None:
+            check_positions(observation[..., :2].detach().cpu().numpy(), self.grid_map, "start")
+            check_positions(goal[..., :2].detach().cpu().numpy(), self.grid_map, "goal")
+        return preference.reshape(-1).cpu()
+
+    def forward(self, observation: Tensor, goal: Tensor, preference: Tensor, n_waypoints: int | None = None
+                ) -> tuple[Tensor, Tensor]:
+        """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
+        latents [..., n, d_z]."""
+        obs_dim = self.node_obs.shape[1]
+        pref = self._checked_query(observation, goal, preference)
+        n = self.n_waypoints if n_waypoints is None else n_waypoints
+        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+            raise ValueError(f"n_waypoints must be a positive int, got {n!r}")
+        batch = observation.shape[:-1]
+        s0, sg = observation.reshape(-1, obs_dim), goal.reshape(-1, obs_dim)
+        d = int(self.representation.latent_dim)
+        like = {"dtype": self.node_obs.dtype, "device": self.node_obs.device}
+        waypoints = torch.empty((s0.shape[0], n, obs_dim), **like)
+        latents = torch.empty((s0.shape[0], n, d), **like)
+        conditioned = bool(self.representation.conditioned)
+        for value in pref.unique().tolist() if conditioned else [float(pref[0])]:
+            rows = (pref == value).nonzero().squeeze(1) if conditioned else torch.arange(len(pref))
+            nodes, z = self.plan_nodes(s0[rows], sg[rows], value, n)
+            waypoints[rows] = self.node_obs[torch.as_tensor(nodes)]
+            latents[rows] = z.to(latents.dtype)
+        return waypoints.reshape(*batch, n, obs_dim), latents.reshape(*batch, n, d)
+
+
+class SupportGraphPlanner(TensorDictModule):
+    """TensorDict form of :class:`GraphPlanner`: in_keys observation, goal, preference → out_keys waypoints,
+    waypoints_latent (those of :class:`~momo_rl.planning.planner.MoMoPlanner`, so either plugs in)."""
+
+    def __init__(self, representation: nn.Module, support_obs: Tensor, support_episode: Tensor | np.ndarray,
+                 n_waypoints: int = 12, *, in_keys: Sequence[Any] = ("observation", "goal", "preference"),
+                 out_keys: Sequence[Any] = ("waypoints", "waypoints_latent"), **kwargs: Any) -> None:
+        core = GraphPlanner(representation, support_obs, support_episode, n_waypoints, **kwargs)
+        super().__init__(core, in_keys=list(in_keys), out_keys=list(out_keys))
+
+    @property
+    def planner(self) -> GraphPlanner:
+        return self.module  # type: ignore[return-value]
+
+    def plan(self, observation: Tensor, goal: Tensor, preference: Tensor | float,
+             n_waypoints: int | None = None) -> tuple[Tensor, Tensor]:
+        """Tensor form, as :meth:`MoMoPlanner.plan <momo_rl.planning.planner.MoMoPlanner.plan>`."""
+        return self.planner(observation, goal, expand_preference(preference, observation), n_waypoints)
