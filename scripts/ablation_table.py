@@ -65,7 +65,8 @@ def variant_row(eval_dir: Path, method: str) -> dict[str, Any]:
         "seeds_path_cvar_rho": [s["path_cvar_rho"] for s in row["seeds"]],
         "checkpoints": [s["checkpoint"] for s in row["seeds"]],
         "decode": protocol.get("decode", "exact"), "knn": protocol.get("knn"),
-        "viterbi_weight": protocol.get("viterbi_weight", 0.0), "queries": protocol.get("queries"),
+        "viterbi_weight": protocol.get("viterbi_weight", 0.0),
+        "planner": protocol.get("planner", "gauss_markov"), "queries": protocol.get("queries"),
         "routes": (protocol.get("config") or {}).get("routes"), "eval_dir": str(eval_dir),
         "closed_loop": row.get("closed_loop") or {},
     }

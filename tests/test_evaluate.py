@@ -202,6 +202,29 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     assert "momo:" in capsys.readouterr().out
 
 
+def test_the_support_graph_planner_runs_beside_the_latent_baselines(workspace, capsys) -> None:
+    """``--planner support_graph`` plans MoMo and IvI over the support graph (IvI: the Δ-free control, flat
+    at every Δ); the SA baselines, the SSE reference and retrieval keep the latent chain."""
+    out = workspace["root"] / "graph"
+    rc = cli(workspace, "--checkpoints momo={momo} ivi_sa={ivi_sa} --ivi {ivi} --dataset {data} "
+             "--delta 0..1:3 --queries 4 --waypoints 6 --bootstrap 20 --plot-queries 0",
+             "--planner", "support_graph", "--out", str(out))
+    assert rc == 0, capsys.readouterr().err
+    metrics = strict_json(out / "metrics.json")
+    assert metrics["protocol"]["planner"] == "support_graph"
+    assert set(metrics["methods"]) == {"momo", "ivi_sa", "ivi", "retrieval"}
+    plans = np.load(out / "plans.npz")
+    ivi = plans["ivi/seed0/plans"]
+    assert ivi.shape == (4, 3, 6, 4) and (ivi == ivi[:, :1]).all()
+    assert metrics["methods"]["ivi"]["seeds"][0]["delta_c"] == 0.0
+    assert metrics["methods"]["ivi"]["seeds"][0]["routes"]["path_delta_c"] == 0.0
+    held = load_dataset(workspace["data"], "held").td["observation"].numpy()
+    rows = {tuple(r) for r in held}
+    assert all(tuple(w) in rows for w in plans["momo/seed0/plans"].reshape(-1, 4))
+    # the SSE reference is IvI's latent-chain plan, so IvI through the graph has a ratio of its own
+    assert metrics["methods"]["ivi"]["seeds"][0]["sse_ratio"] > 0
+
+
 def test_a_repeated_name_is_several_seeds(workspace) -> None:
     out = workspace["root"] / "seeds"
     rc = cli(
@@ -247,6 +270,8 @@ def test_a_config_file_runs_as_the_flags_do(workspace, tmp_path) -> None:
         ("--checkpoints momo:{momo}", "name=PATH"),
         ("--checkpoint {momo} --queries 0", "--queries must be >= 1"),
         ("--checkpoint {momo} --max-support 0", "--max-support must be >= 1"),
+        ("--checkpoint {momo} --planner astar", "--planner must be one of gauss_markov, support_graph"),
+        ("--checkpoint {momo} --planner support_graph --max-support 50", "drop --decode, --knn and"),
         ("", "at least one checkpoint"),
         ("--checkpoint {momo} --map contour", "not the dataset's map"),
         ("--checkpoint {momo} --device tpu9", "--device 'tpu9'"),

@@ -87,6 +87,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "with --decode viterbi: its k candidates")
     p.add_argument("--decode", help="exact (default: nearest neighbours) | viterbi (of each waypoint's knn "
                    "nearest, the chain most likely under the model's A_Δ; no Δ label is read)")
+    p.add_argument("--planner", help="gauss_markov (default: the paper's latent chain, decoded) | "
+                   "support_graph (MoMo and IvI: the cheapest chain of held-out states under the model at Δ; "
+                   "no Δ label is read)")
     p.add_argument("--viterbi-weight", type=float, metavar="W",
                    help="viterbi: pull of each choice towards its own latent waypoint (default 0)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
@@ -327,7 +330,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     setup = OpenLoopSetup(
         dataset, grid_map, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
         seed=cfg.seed, max_support=cfg.max_support, device=device, decode=cfg.decode,
-        viterbi_weight=cfg.viterbi_weight,
+        viterbi_weight=cfg.viterbi_weight, planner=cfg.planner,
         routes=_route_queries(cfg.routes or grid_map.name, grid_map, cfg.seed),
         alpha=float(dataset.meta.get("alpha", 0.9)),
     )
@@ -391,6 +394,7 @@ def _protocol(cfg: EvaluateConfig, dataset: Any, grid_map: Any, deltas: list[flo
         "knn": cfg.knn,
         "decode": cfg.decode,
         "viterbi_weight": cfg.viterbi_weight,
+        "planner": cfg.planner,
         "queries": len(queries),
         "queries_requested": cfg.queries,
         "query_candidates": queries.candidates,

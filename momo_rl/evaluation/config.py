@@ -27,6 +27,9 @@ from momo_rl.config import ConfigError
 from momo_rl.preference import check_delta
 
 DECODERS = ("exact", "viterbi")  # --decode: momo_rl.planning.planner.LatentPlanner's decode modes
+# --planner: the latent chain's posterior mean, decoded (the paper), or the cheapest chain of support states
+# under the model at Δ (momo_rl.planning.support_graph); the second applies to MoMo and IvI only
+PLANNERS = ("gauss_markov", "support_graph")
 
 DEFAULT_RANGE_POINTS = 11
 # the RolloutConfig fields the closed-loop flags may set (momo_rl.evaluation.rollouts)
@@ -37,8 +40,14 @@ class EvaluationError(ConfigError):
     """Bad input to ``evaluate``: printed as one clear line, exit status 2."""
 
 
-def check_decoding(decode: str, knn: int, viterbi_weight: float) -> None:
+def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str = "gauss_markov",
+                   max_support: int | None = None) -> None:
     """evaluate's decoding flags (also checked by scripts that pass them on), each error naming its flag."""
+    if planner not in PLANNERS:
+        raise EvaluationError(f"--planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
+    if planner == "support_graph" and (decode != "exact" or knn != 1 or max_support is not None):
+        raise EvaluationError("--planner support_graph plans over whole held-out trajectories and decodes "
+                              "nothing: drop --decode, --knn and --max-support")
     if knn < 1:
         raise EvaluationError(f"--knn must be >= 1, got {knn}")
     if decode not in DECODERS:
@@ -148,6 +157,7 @@ class EvaluateConfig:
     waypoints: int = 12  # per plan, as the paper
     knn: int = 1  # decode each waypoint to the mean of its k nearest (viterbi: its k candidates)
     decode: str = "exact"  # exact: nearest neighbour(s); viterbi: the chain most likely under A_Δ
+    planner: str = "gauss_markov"  # or support_graph (MoMo and IvI: momo_rl.planning.support_graph)
     viterbi_weight: float = 0.0  # viterbi: pull of each choice towards its own latent waypoint
     bootstrap: int = 1000  # resamples for the CIs
     max_support: int | None = None  # decode among a seeded subset of N held-out states (None: all)
@@ -175,7 +185,7 @@ class EvaluateConfig:
         for name in ("queries", "waypoints", "bootstrap"):
             if getattr(self, name) < 1:
                 raise EvaluationError(f"--{name} must be >= 1, got {getattr(self, name)}")
-        check_decoding(self.decode, self.knn, self.viterbi_weight)
+        check_decoding(self.decode, self.knn, self.viterbi_weight, self.planner, self.max_support)
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():

@@ -50,7 +50,7 @@ class MethodResult:
     metrics: dict[str, Any] = field(default_factory=dict)
 
 
-def plan_on_grid(planner: MoMoPlanner, queries: QuerySet, deltas: Sequence[float]) -> np.ndarray:
+def plan_on_grid(planner: Any, queries: QuerySet, deltas: Sequence[float]) -> np.ndarray:
     """Waypoints [Q, K, n, obs_dim] of every query planned at every Δ (all queries at one Δ batched)."""
     plans = []
     for d in deltas:
@@ -130,6 +130,7 @@ class OpenLoopSetup:
     knn: int = 1
     decode: str = "exact"  # or "viterbi" (the planner's decode modes that need no index)
     viterbi_weight: float = 0.0
+    planner: str = "gauss_markov"  # or "support_graph" (MoMo and IvI; the others keep the latent chain)
     n_boot: int = 1000
     seed: int = 0
     max_support: int | None = None
@@ -180,12 +181,26 @@ def plan_paths(setup: OpenLoopSetup, start: torch.Tensor, plans: np.ndarray, goa
     return path_metrics(s, plans[..., idx], g, setup.geometry, alpha=setup.alpha).as_dict()
 
 
-def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, targets: np.ndarray
-               ) -> MethodResult:
-    """Plans of every query (and route query) at every Δ, their costs, paths, SSE and route labels."""
-    planner = MoMoPlanner(rep, setup.support_obs, setup.support_delta, setup.n_waypoints, knn=setup.knn,
-                          grid_map=setup.grid_map, device=setup.device, decode=setup.decode,
-                          viterbi_weight=setup.viterbi_weight)
+def make_planner(setup: OpenLoopSetup, rep: nn.Module, planner: str | None = None) -> Any:
+    """The planner of ``rep`` on the setup's support: ``planner`` (default: the setup's) where the kind
+    has a latent chain and no Δ in its input (MoMo, IvI), else the latent chain."""
+    kind = planner or setup.planner
+    if kind == "support_graph" and rep.plans_by == "gauss_markov" and not rep.state_augmented:
+        from momo_rl.planning.support_graph import SupportGraphPlanner
+
+        return SupportGraphPlanner(rep, setup.support_obs, setup._support_episode, setup.n_waypoints,
+                                   position_dims=tuple(setup.plan_index), grid_map=setup.grid_map,
+                                   device=setup.device)
+    return MoMoPlanner(rep, setup.support_obs, setup.support_delta, setup.n_waypoints, knn=setup.knn,
+                       grid_map=setup.grid_map, device=setup.device, decode=setup.decode,
+                       viterbi_weight=setup.viterbi_weight)
+
+
+def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, targets: np.ndarray,
+               planner: str | None = None) -> MethodResult:
+    """Plans of every query (and route query) at every Δ, their costs, paths, SSE and route labels
+    (``planner``: as :func:`make_planner`)."""
+    planner = make_planner(setup, rep, planner)
     q = setup.queries.to(setup.device)
     plans = plan_on_grid(planner, q, setup.deltas)
     own, _ = planner.plan(q.start, q.goal, q.delta)
@@ -268,18 +283,22 @@ def evaluate_open_loop(
     """Plans, costs and metrics for each method (a list of (source, representation) per training seed).
 
     ``ivi``: IvI representations whose mean per-trajectory SSE is the reference of every method's
-    ``sse_ratio``. Queries' own trajectories are never in the decoding support (``OpenLoopSetup``).
+    ``sse_ratio``, always planned by the paper's latent chain (so are the reference and the retrieval
+    baseline built on it); with ``setup.planner == "support_graph"`` the "ivi" row is IvI through the
+    support graph, the Δ-free control of that planner. Queries' own trajectories are never in the
+    decoding support (``OpenLoopSetup``).
     Returns (metrics dict ready for metrics.json, raw results per method).
     """
     targets = sse_targets(setup.dataset, setup.queries, setup.n_waypoints)
-    ivi_results = [run_method(setup, "ivi", src, rep, targets) for src, rep in ivi]
+    ivi_results = [run_method(setup, "ivi", src, rep, targets, "gauss_markov") for src, rep in ivi]
     reference = np.mean([r.sse for r in ivi_results], axis=0) if ivi_results else None
     results: dict[str, list[MethodResult]] = {
         name: [run_method(setup, name, src, rep, targets) for src, rep in seeds]
         for name, seeds in methods.items()
     }
     if ivi_results and "ivi" not in results:
-        results["ivi"] = ivi_results
+        own = setup.planner == "gauss_markov"
+        results["ivi"] = ivi_results if own else [run_method(setup, "ivi", s, r, targets) for s, r in ivi]
     if setup.retrieval and ivi_results:
         results["retrieval"] = [retrieval_result(setup, ivi_results[0])]
     return report_results(setup, results, reference), results
