@@ -1,5 +1,5 @@
 """Planning by inference: the Gauss-Markov waypoint posterior, nearest-neighbour decoding, `MoMoPlanner`,
-and plan repair for execution (`refine_plans`)."""
+the support-graph planner (`SupportGraphPlanner`), and plan repair for execution (`refine_plans`)."""
 
 from momo_rl.planning.decoding import (
     DeltaGridIndex,
@@ -22,12 +22,15 @@ from momo_rl.planning.gauss_markov import (
 )
 from momo_rl.planning.planner import LatentPlanner, MoMoPlanner, check_positions
 from momo_rl.planning.refine import Demonstrations, PlanRepair, RefineConfig, RefinedPlans, refine_plans
+from momo_rl.planning.support_graph import GraphConfig, GraphPlanner, SupportGraph, SupportGraphPlanner
 from momo_rl.preference import check_delta
 
 __all__ = [
     "DeltaGridIndex",
     "Demonstrations",
     "GaussMarkovFactor",
+    "GraphConfig",
+    "GraphPlanner",
     "GridIndexConfig",
     "LatentPlanner",
     "MoMoPlanner",
@@ -35,6 +38,8 @@ __all__ = [
     "RefineConfig",
     "RefinedPlans",
     "SupportEmbeddings",
+    "SupportGraph",
+    "SupportGraphPlanner",
     "SupportIndex",
     "check_delta",
     "check_positions",
