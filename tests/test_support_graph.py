@@ -95,6 +95,16 @@ def test_the_model_at_delta_picks_the_route() -> None:
     torch.testing.assert_close(z1, ZoneModel().encode(bold[0], torch.tensor(1.0))[None])
 
 
+def test_moving_the_planner_drops_its_cached_embeddings() -> None:
+    obs, episode = two_routes()
+    planner = GraphPlanner(ZoneModel(), obs, episode, config=GraphConfig(stride=1))
+    before = planner(*ENDS, torch.tensor([0.0]))[0]
+    assert planner._latents.get(0.0) is not None
+    planner.to(torch.float32)  # any _apply, as .to(device) is
+    assert planner._latents.get(0.0) is None
+    assert torch.equal(planner(*ENDS, torch.tensor([0.0]))[0], before)
+
+
 def test_a_delta_free_model_plans_the_same_at_every_delta() -> None:
     obs, episode = two_routes()
     planner = SupportGraphPlanner(ZoneModel(conditioned=False), obs, episode, config=GraphConfig(stride=1))

@@ -166,28 +166,33 @@ class GraphPlanner(nn.Module):
         self.n_waypoints = n_waypoints
         self.grid_map = grid_map
         self.kappa = _kappa(float(representation.norm_target))
-        self._latents: LRUCache[float | None, tuple[Tensor, Tensor]] = LRUCache(cache_size)
+        self._latents: LRUCache[float | None, tuple[Tensor, Tensor, Any]] = LRUCache(cache_size)
 
     def clear_cache(self) -> None:
         """Forget the per-Δ embeddings (after changing the representation's weights)."""
         self._latents.clear()
 
+    def _apply(self, fn: Any, recurse: bool = True) -> GraphPlanner:  # .to(device) invalidates the cache
+        super()._apply(fn, recurse)
+        if hasattr(self, "_latents"):
+            self.clear_cache()
+        return self
+
     def model_at(self, delta: float) -> tuple[Tensor, Tensor, Any]:
         """(ψ_Δ of the nodes [N, d] float64, A_Δ [d, d] float64, ψ_Δ as a function) at ``delta``."""
         rep = self.representation
         key = delta_key(delta) if rep.conditioned else None
-        d_t = None if key is None else torch.tensor(key, dtype=torch.float32, device=self.node_obs.device)
-        encode = (lambda obs: rep.encode(obs, d_t)) if d_t is None or not hasattr(rep, "encoder_at") \
-            else rep.encoder_at(d_t)
 
-        def make() -> tuple[Tensor, Tensor]:
+        def make() -> tuple[Tensor, Tensor, Any]:
+            d_t = None if key is None else torch.tensor(key, dtype=torch.float32, device=self.node_obs.device)
+            encode = (lambda obs: rep.encode(obs, d_t)) if d_t is None or not hasattr(rep, "encoder_at") \
+                else rep.encoder_at(d_t)
             with torch.no_grad():
                 z = torch.cat([encode(chunk) for chunk in self.node_obs.split(EMBED_CHUNK)]).double()
                 A = rep.transition(d_t).detach().double().reshape(z.shape[1], z.shape[1])
-            return z, A
+            return z, A, encode
 
-        z, A = self._latents.get_or_make(key, make)
-        return z, A, encode
+        return self._latents.get_or_make(key, make)
 
     def _costs(self, z: Tensor, A: Tensor, z0: Tensor, zg: Tensor, s_near: np.ndarray, g_near: np.ndarray
                ) -> csr_matrix:
