@@ -73,6 +73,38 @@ def _check_waypoints(n: Any) -> int:
     return n
 
 
+def check_representation_attributes(representation: nn.Module) -> None:
+    """Refuse an object that lacks the ``Representation`` attributes a planner reads (``TypeError``)."""
+    missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
+    if missing:
+        raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+
+
+def check_query(observation: Tensor, goal: Tensor, preference: Tensor, obs_dim: int, grid_map: Any | None
+                ) -> Tensor:
+    """A planner call's preference as [...] on the observations' device, once the shapes, Δ in [0, 1] and
+    (with a ``grid_map``) the start and goal positions are checked; each error names what is wrong."""
+    if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
+        raise ValueError(
+            f"observation and goal must both have shape [..., {obs_dim}], got "
+            f"{tuple(observation.shape)} and {tuple(goal.shape)}"
+        )
+    batch = observation.shape[:-1]
+    preference = torch.as_tensor(preference, device=observation.device)
+    if preference.shape == (*batch, 1):
+        preference = preference.squeeze(-1)
+    if preference.shape != batch:
+        raise ValueError(
+            f"preference must have shape {list(batch)} or {[*batch, 1]} to match the observations, "
+            f"got {list(preference.shape)}"
+        )
+    check_delta(preference)
+    if grid_map is not None:
+        check_positions(observation[..., :2].detach().cpu().numpy(), grid_map, "start")
+        check_positions(goal[..., :2].detach().cpu().numpy(), grid_map, "goal")
+    return preference
+
+
 def _check_options(representation: nn.Module, n_waypoints: int, decode: str, viterbi_weight: float,
                    index_config: Any) -> None:
     """Refuse a planner option or a representation the planner cannot use, naming it."""
@@ -83,9 +115,7 @@ def _check_options(representation: nn.Module, n_waypoints: int, decode: str, vit
         raise ValueError(f"viterbi_weight must be a finite number >= 0, got {viterbi_weight!r}")
     if index_config is not None and not isinstance(index_config, GridIndexConfig):
         raise TypeError(f"index_config must be a GridIndexConfig, got {type(index_config).__name__}")
-    missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
-    if missing:
-        raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+    check_representation_attributes(representation)
     if representation.plans_by not in PLANS_BY:
         raise ValueError(f"representation.plans_by must be one of {PLANS_BY}, got "
                          f"{representation.plans_by!r}")
@@ -301,24 +331,8 @@ class LatentPlanner(nn.Module):
         """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
         latents [..., n, d_z]; ``n_waypoints`` overrides n for this call."""
         obs_dim = self.support_obs.shape[1]
-        if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
-            raise ValueError(
-                f"observation and goal must both have shape [..., {obs_dim}], got "
-                f"{tuple(observation.shape)} and {tuple(goal.shape)}"
-            )
+        preference = check_query(observation, goal, preference, obs_dim, self.grid_map)
         batch = observation.shape[:-1]
-        preference = torch.as_tensor(preference, device=observation.device)
-        if preference.shape == (*batch, 1):
-            preference = preference.squeeze(-1)
-        if preference.shape != batch:
-            raise ValueError(
-                f"preference must have shape {list(batch)} or {[*batch, 1]} to match the observations, "
-                f"got {list(preference.shape)}"
-            )
-        check_delta(preference)
-        if self.grid_map is not None:
-            check_positions(observation[..., :2].detach().cpu().numpy(), self.grid_map, "start")
-            check_positions(goal[..., :2].detach().cpu().numpy(), self.grid_map, "goal")
 
         device, dtype = self.support_obs.device, self.support_obs.dtype
         s0 = observation.reshape(-1, obs_dim).to(device, dtype)

@@ -42,9 +42,14 @@ from torch import Tensor, nn
 
 from momo_rl.planning.cache import LRUCache
 from momo_rl.planning.gauss_markov import _kappa
-from momo_rl.planning.planner import REPRESENTATION_ATTRIBUTES, check_positions, expand_preference
+from momo_rl.planning.planner import (
+    _check_waypoints,
+    check_query,
+    check_representation_attributes,
+    expand_preference,
+)
 from momo_rl.planning.viterbi import transition_energy
-from momo_rl.preference import check_delta, delta_key
+from momo_rl.preference import delta_key
 
 __all__ = ["GraphConfig", "GraphPlanner", "SupportGraph", "SupportGraphPlanner"]
 
@@ -128,9 +133,7 @@ class SupportGraph:
 
 
 def _check_representation(representation: nn.Module) -> None:
-    missing = [a for a in REPRESENTATION_ATTRIBUTES if not hasattr(representation, a)]
-    if missing:
-        raise TypeError(f"representation lacks the Representation attributes {missing} (docs/DESIGN.md)")
+    check_representation_attributes(representation)
     if representation.plans_by != "gauss_markov" or representation.state_augmented:
         raise ValueError(f"the support graph needs a representation with a latent chain and no Δ in its "
                          f"input (MoMo, IvI), got kind {representation.kind!r}")
@@ -156,8 +159,7 @@ class GraphPlanner(nn.Module):
         if support_obs.dim() != 2 or support_obs.shape[1] != int(representation.obs_dim):
             raise ValueError(f"support_obs must have shape [M, {representation.obs_dim}] to match the "
                              f"representation, got {tuple(support_obs.shape)}")
-        if isinstance(n_waypoints, bool) or not isinstance(n_waypoints, int) or n_waypoints < 1:
-            raise ValueError(f"n_waypoints must be a positive int, got {n_waypoints!r}")
+        _check_waypoints(n_waypoints)
         if device is None:
             device = next(iter(representation.parameters()), support_obs).device
         self.representation = representation.to(device)
@@ -251,34 +253,13 @@ class GraphPlanner(nn.Module):
         nodes = np.stack([self._waypoint_nodes(p, s, g, n) for p, s, g in zip(paths, s_pos, g_pos)])
         return nodes, z[torch.as_tensor(nodes)]
 
-    def _checked_query(self, observation: Tensor, goal: Tensor, preference: Tensor) -> Tensor:
-        """The preference [Q] on the CPU once shapes, Δ in [0, 1] and the ends' positions are checked."""
-        obs_dim = self.node_obs.shape[1]
-        if observation.shape[-1:] != (obs_dim,) or goal.shape != observation.shape:
-            raise ValueError(f"observation and goal must both have shape [..., {obs_dim}], got "
-                             f"{tuple(observation.shape)} and {tuple(goal.shape)}")
-        batch = observation.shape[:-1]
-        preference = torch.as_tensor(preference)
-        if preference.shape == (*batch, 1):
-            preference = preference.squeeze(-1)
-        if preference.shape != batch:
-            raise ValueError(f"preference must have shape {list(batch)} or {[*batch, 1]} to match the "
-                             f"observations, got {list(preference.shape)}")
-        check_delta(preference)
-        if self.grid_map is not None:
-            check_positions(observation[..., :2].detach().cpu().numpy(), self.grid_map, "start")
-            check_positions(goal[..., :2].detach().cpu().numpy(), self.grid_map, "goal")
-        return preference.reshape(-1).cpu()
-
     def forward(self, observation: Tensor, goal: Tensor, preference: Tensor, n_waypoints: int | None = None
                 ) -> tuple[Tensor, Tensor]:
         """observation, goal [..., obs_dim]; preference [...] or [..., 1] → waypoints [..., n, obs_dim],
         latents [..., n, d_z]."""
         obs_dim = self.node_obs.shape[1]
-        pref = self._checked_query(observation, goal, preference)
-        n = self.n_waypoints if n_waypoints is None else n_waypoints
-        if isinstance(n, bool) or not isinstance(n, int) or n < 1:
-            raise ValueError(f"n_waypoints must be a positive int, got {n!r}")
+        pref = check_query(observation, goal, preference, obs_dim, self.grid_map).reshape(-1).cpu()
+        n = self.n_waypoints if n_waypoints is None else _check_waypoints(n_waypoints)
         batch = observation.shape[:-1]
         s0, sg = observation.reshape(-1, obs_dim), goal.reshape(-1, obs_dim)
         d = int(self.representation.latent_dim)
