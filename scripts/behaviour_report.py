@@ -59,6 +59,7 @@ class BehaviourConfig:
     delta: str = "0..1"  # evaluate's Δ grid
     queries: int = 100
     bootstrap: int = 1000
+    planner: str | None = None  # evaluate's --planner (None: its default, the support graph on Point maps)
     collect_only: bool = False  # only rebuild the JSON from finished runs
 
     def validate(self) -> None:
@@ -105,6 +106,8 @@ def evaluate_argv(
         str(out),
         "--overwrite",
     ]
+    if cfg.planner:
+        argv += ["--planner", cfg.planner]
     named = [f"{m}={p}" for m, paths in found.items() if m != "ivi" for p in paths]
     if named:
         argv += ["--checkpoints", *named]
@@ -168,14 +171,29 @@ def collect(maps: Sequence[str], cfg: BehaviourConfig) -> dict[str, Any]:
     return {"table": table, "provenance": provenance}
 
 
+def committed(out: Path, name: str, fresh: Sequence[str]) -> dict[str, Any]:
+    """The entries of ``out/name`` (a ``{map: ...}`` JSON, or its provenance's ``by_map``) of the maps with
+    no evaluation under ``runs`` now, kept as they were so that a rebuild never drops a map's rows."""
+    path = out / name
+    if not path.exists():
+        return {}
+    try:
+        data = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{path}: not valid JSON ({e}); restore it from git before a rebuild") from None
+    data = data.get("by_map", {}) if name == "behaviour_provenance.json" else data
+    return {m: v for m, v in data.items() if m not in fresh}
+
+
 def write_paper_table(maps: Sequence[str], cfg: BehaviourConfig) -> None:
     """The paper's waypoint-sum table (``summary.json`` / ``summary.md``) from the same evaluations."""
     from momo_rl.evaluation.report import markdown_report, summary_from_metrics
 
-    summary = {}
+    summary = committed(Path(cfg.out), "summary.json", maps)
     for map_name in maps:
         path = Path(cfg.runs) / map_name / "behaviour_eval" / "metrics.json"
         summary[map_name] = summary_from_metrics(json.loads(path.read_text()), str(path))
+    summary = dict(sorted(summary.items()))
     (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
     title = "Point open-loop planning metrics, the paper's protocol (queries outside the decoding support)"
     (Path(cfg.out) / "summary.md").write_text(markdown_report(summary, title=title))
@@ -190,6 +208,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--delta", help="default 0..1")
     p.add_argument("--queries", type=int, help="default 100")
     p.add_argument("--bootstrap", type=int, help="default 1000")
+    p.add_argument("--planner", help="evaluate's --planner (default: evaluate's own, per map)")
     p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
     return p
 
@@ -211,14 +230,21 @@ def main(argv: Sequence[str] | None = None) -> int:
     all_maps = [
         d.name for d in sorted(runs.iterdir()) if (d / "behaviour_eval" / "metrics.json").exists()
     ]
+    kept = committed(out, "behaviour.json", all_maps)  # read before anything is rewritten
+    kept_provenance = committed(out, "behaviour_provenance.json", all_maps)
     report = collect(all_maps, cfg)
+    table = dict(sorted({**kept, **report["table"]}.items()))
+    provenance = dict(sorted({**kept_provenance, **report["provenance"]}.items()))
     out.mkdir(parents=True, exist_ok=True)
     command = "python scripts/behaviour_report.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    (out / "behaviour.json").write_text(json.dumps(report["table"], indent=1))
     write_paper_table(all_maps, cfg)
-    (out / "behaviour_provenance.json").write_text(
-        json.dumps({"command": command, "by_map": report["provenance"]}, indent=1)
-    )
+    (out / "behaviour.json").write_text(json.dumps(table, indent=1))
+    (out / "behaviour_provenance.json").write_text(json.dumps(
+        {"command": command, "kept_from_earlier_runs": sorted(kept), "by_map": provenance}, indent=1))
+    if kept:
+        print(f"[behaviour] kept the committed rows of {', '.join(sorted(kept))} (no evaluation under "
+              f"{runs} now)", flush=True)
+    (out / "behaviour.md").write_text(behaviour_markdown(table))
     (out / "behaviour.md").write_text(behaviour_markdown(report["table"]))
     print((out / "behaviour.md").read_text())
     return 0

@@ -1,4 +1,5 @@
-"""The Drone's table row: scripts/reproduce.py (dry run, collect mode), the behaviour writer, 3-D figures."""
+"""The Drone's table row: scripts/reproduce.py (dry run, collect mode), the behaviour writer, 3-D figures;
+the Point behaviour report's rebuild (scripts/behaviour_report.py --collect-only)."""
 
 from __future__ import annotations
 
@@ -207,3 +208,32 @@ def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
     with pytest.raises(SystemExit):
         table.main(["--name", "d", "--map", "m", "--variants", f"x={tmp_path / 'missing'}",
                     "--out", str(out)])
+
+
+def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path, capsys):
+    report = load_script("scripts/behaviour_report.py")
+    runs, out = tmp_path / "runs", tmp_path / "results"
+    (runs / "contour" / "behaviour_eval").mkdir(parents=True)
+    metrics = synthetic_metrics()
+    metrics["methods"]["momo"]["planner"] = "support_graph"
+    (runs / "contour" / "behaviour_eval" / "metrics.json").write_text(json.dumps(metrics))
+    out.mkdir()
+    old_row = {"momo": behaviour_from_metrics(synthetic_metrics())["momo"] | {"path_cvar_rho": 0.5}}
+    (out / "behaviour.json").write_text(json.dumps({"bypass": old_row, "contour": {"stale": {}}}))
+    (out / "summary.json").write_text(json.dumps({"bypass": {"momo": {"delta_c": 1.0}}}))
+    (out / "behaviour_provenance.json").write_text(json.dumps({"by_map": {"bypass": {"run": "old"}}}))
+    argv = ["--collect-only", "--runs", str(runs), "--out", str(out)]
+    assert report.main(argv) == 0
+    table = json.loads((out / "behaviour.json").read_text())
+    assert table["bypass"] == old_row  # no evaluation of it now: kept as committed
+    assert set(table["contour"]) == {"momo", "ivi_sa", "ivi"}  # re-evaluated: rebuilt, the stale row gone
+    assert table["contour"]["momo"]["planner"] == "support_graph" and table["contour"]["ivi"]["planner"] is None
+    assert set(json.loads((out / "summary.json").read_text())) == {"bypass", "contour"}
+    provenance = json.loads((out / "behaviour_provenance.json").read_text())
+    assert provenance["kept_from_earlier_runs"] == ["bypass"] and provenance["by_map"]["bypass"] == {"run": "old"}
+    assert "kept the committed rows of bypass" in capsys.readouterr().out
+    assert "| contour | momo | support_graph | 0.90" in (out / "behaviour.md").read_text()
+    (out / "behaviour.json").write_text("{not json")  # a corrupt table is refused, and left as it is
+    with pytest.raises(SystemExit, match="behaviour.json: not valid JSON"):
+        report.main(argv)
+    assert (out / "behaviour.json").read_text() == "{not json"

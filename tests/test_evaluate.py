@@ -144,7 +144,8 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
     rc = cli(
         workspace,
         "--checkpoints momo={momo} ivi_sa={ivi_sa} --checkpoint {pca_sa} --ivi {ivi} --dataset {data} "
-        "--delta 0..1:5 --queries 6 --seed 3 --waypoints 8 --bootstrap 50 --plot-queries 2",
+        "--delta 0..1:5 --queries 6 --seed 3 --waypoints 8 --bootstrap 50 --plot-queries 2 "
+        "--planner gauss_markov",  # the paper's protocol: IvI's own plans are the SSE reference
         "--out",
         str(out),
     )
@@ -203,12 +204,13 @@ def test_evaluate_writes_metrics_plans_and_plots(workspace, capsys) -> None:
 
 
 def test_the_support_graph_planner_runs_beside_the_latent_baselines(workspace, capsys) -> None:
-    """``--planner support_graph`` plans MoMo and IvI over the support graph (IvI: the Δ-free control, flat
-    at every Δ); the SA baselines, the SSE reference and retrieval keep the latent chain."""
+    """On a Point map the default planner is the support graph: MoMo and IvI are planned over it (IvI: the
+    Δ-free control, flat at every Δ); the SA baselines, the SSE reference and retrieval keep the latent
+    chain."""
     out = workspace["root"] / "graph"
     rc = cli(workspace, "--checkpoints momo={momo} ivi_sa={ivi_sa} --ivi {ivi} --dataset {data} "
              "--delta 0..1:3 --queries 4 --waypoints 6 --bootstrap 20 --plot-queries 0",
-             "--planner", "support_graph", "--out", str(out))
+             "--out", str(out))
     assert rc == 0, capsys.readouterr().err
     metrics = strict_json(out / "metrics.json")
     assert metrics["protocol"]["planner"] == "support_graph"
@@ -237,6 +239,7 @@ def test_a_repeated_name_is_several_seeds(workspace) -> None:
     assert rc == 0
     metrics = strict_json(out / "metrics.json")
     assert metrics["protocol"]["support"]["states"] == 500
+    assert metrics["protocol"]["planner"] == "gauss_markov"  # a decoding flag asks for the latent chain
     momo = metrics["methods"]["momo"]
     assert momo["summary"]["seeds"] == 2 and len(momo["seeds"]) == 2
     assert momo["seeds"][0]["delta_c"] == momo["seeds"][1]["delta_c"]  # same weights, same queries

@@ -10,7 +10,7 @@ import pytest
 
 from momo_rl.config import REPO_ROOT, ConfigError, to_dict
 from momo_rl.evaluation.cli import main, parse_args
-from momo_rl.evaluation.config import EvaluateConfig, EvaluationError
+from momo_rl.evaluation.config import EvaluateConfig, EvaluationError, resolve_planner
 
 FLAGS = ("--checkpoints momo=runs/a momo=runs/b --checkpoint runs/c.pt --ivi runs/ivi --dataset data/x "
          "--map four_obstacles --delta 0,0.5,1 --queries 30 --seed 2 --waypoints 8 --knn 3 --bootstrap 50 "
@@ -141,3 +141,21 @@ def test_a_bad_key_is_answered_before_torch_is_imported(tmp_path) -> None:
                           timeout=120)
     assert done.returncode == 0, done.stderr
     assert "'querys'" in done.stderr
+
+
+@pytest.mark.parametrize(
+    ("options", "point_map", "planner"),
+    [
+        ({}, True, "support_graph"),  # Point maps: the graph, where it is measured to move the route
+        ({}, False, "gauss_markov"),  # other environments: the latent chain
+        ({"knn": 8}, True, "gauss_markov"),  # a decoding flag tunes the chain's decoding: the chain
+        ({"decode": "viterbi"}, True, "gauss_markov"),
+        ({"max_support": 100}, True, "gauss_markov"),
+        ({"planner": "gauss_markov"}, True, "gauss_markov"),  # an explicit --planner wins
+        ({"planner": "support_graph"}, False, "support_graph"),
+    ],
+)
+def test_the_default_planner_follows_the_environment(options, point_map, planner) -> None:
+    cfg = EvaluateConfig(dataset="d", out="o", checkpoint=["c"], **options)
+    cfg.validate()
+    assert resolve_planner(cfg, point_map) == planner

@@ -2,7 +2,7 @@
 
 :func:`behaviour_from_metrics` reads one ``evaluate`` metrics.json (one env, several methods) into::
 
-    {method: {"path_cvar_rho", "path_delta_c", "path_r_norm", "waypoint_rho", "waypoint_delta_c",
+    {method: {"planner", "path_cvar_rho", "path_delta_c", "path_r_norm", "waypoint_rho", "waypoint_delta_c",
               "sse_ratio", "leg_collision_frac", "plans_with_collision_frac", "route_change_frac",
               "safe_route_frac": {"0": .., "1": ..}, "safe_route_frac_by_delta",
               "risky_route_frac": {"0": .., "1": ..}, "route_path_cvar_by_delta", "route_path_delta_c",
@@ -103,6 +103,7 @@ def method_entry(m: Mapping[str, Any], closed: Mapping[str, Any] | None, name: s
     averaged = m["seed_averaged"]
     safe = _route_share_by_delta(m, "safe_route_frac")
     return {
+        "planner": m.get("planner"),  # None: an evaluation made before it was stored
         "path_cvar_rho": averaged["path_cvar"]["spearman_rho"],
         "path_cvar_rho_ci": averaged["path_cvar"].get("spearman_rho_ci"),  # bootstrap over queries
         "path_cvar_rho_seed_mean": _mean([s.get("path_cvar_rho") for s in m["seeds"]]),
@@ -159,16 +160,16 @@ def _rho_cell(e: Mapping[str, Any]) -> str:
 def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
     """Two markdown tables of ``{env: {method: row}}``: open loop (path risk, routes), closed loop."""
     lines = [
-        "| map | method | path-CVaR ρ: seed-averaged [95 % CI over queries] · each seed (mean) | path ΔC | "
-        "waypoint ρ | legs through obstacles | route change | "
+        "| map | method | planner | path-CVaR ρ: seed-averaged [95 % CI over queries] · each seed (mean) | "
+        "path ΔC | waypoint ρ | legs through obstacles | route change | "
         "safe route Δ=0 / Δ=1 | seeds |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|",
+        "|---|---|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for map_name, methods in table.items():
         for name, e in methods.items():
             safe = e["safe_route_frac"] or {}
             lines.append(
-                f"| {map_name} | {name} | {_rho_cell(e)} | {_f(e['path_delta_c'])} | "
+                f"| {map_name} | {name} | {e.get('planner') or '—'} | {_rho_cell(e)} | {_f(e['path_delta_c'])} | "
                 f"{_f(e['waypoint_rho'])} | {_f(e['leg_collision_frac'])} | {_f(e['route_change_frac'])} | "
                 f"{_f(safe.get('0'))} / {_f(safe.get('1'))} | {len(e['seeds'])} |"
             )

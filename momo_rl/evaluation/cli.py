@@ -14,6 +14,9 @@ over seeds). ``--ivi`` checkpoints are the reference of the waypoint-SSE ratio (
 
 ``--delta`` takes one value (``0.3``), a list (``0,0.5,1``) or a range: ``0..1`` is 11 values,
 ``0..1:21`` 21 values. Queries are a fixed seeded set of held-out trajectories (start τ[0], goal τ[−1]).
+On a Point map MoMo and IvI are planned over the support graph unless ``--planner gauss_markov`` (or a
+decoding flag: ``--decode``, ``--knn``, ``--viterbi-weight``, ``--max-support``) asks for the latent chain;
+the other environments keep the latent chain. ``protocol.planner`` records which.
 
 Writes, atomically, ``OUT/metrics.json`` (protocol, per-method per-seed metrics, the paper's table),
 ``OUT/plans.npz`` (every decoded plan) and the PNG plots. ``--closed-loop`` hands the same context to
@@ -29,6 +32,7 @@ under ``protocol.config``.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import sys
 from collections.abc import Sequence
@@ -47,6 +51,7 @@ from momo_rl.evaluation.config import (
     EvaluationError,
     parse_deltas,
     parse_named,
+    resolve_planner,
     split_list,
 )
 from momo_rl.io import ExistsError, LockError, atomic_directory, atomic_write_json, check_overwrite, hold_lock
@@ -87,9 +92,10 @@ def build_parser() -> argparse.ArgumentParser:
                    "with --decode viterbi: its k candidates")
     p.add_argument("--decode", help="exact (default: nearest neighbours) | viterbi (of each waypoint's knn "
                    "nearest, the chain most likely under the model's A_Δ; no Δ label is read)")
-    p.add_argument("--planner", help="gauss_markov (default: the paper's latent chain, decoded) | "
-                   "support_graph (MoMo and IvI: the cheapest chain of held-out states under the model at Δ; "
-                   "no Δ label is read)")
+    p.add_argument("--planner", help="support_graph (default on Point maps; MoMo and IvI: the cheapest "
+                   "chain of held-out states under the model at Δ; no Δ label is read) | gauss_markov (the "
+                   "paper's latent chain, decoded; default elsewhere and with --decode, --knn, "
+                   "--viterbi-weight or --max-support)")
     p.add_argument("--viterbi-weight", type=float, metavar="W",
                    help="viterbi: pull of each choice towards its own latent waypoint (default 0)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
@@ -318,6 +324,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     except (DatasetError, FileNotFoundError) as e:
         raise EvaluationError(f"--dataset {cfg.dataset}: {e}") from None
     spec = environment_spec(cfg, dataset)
+    cfg = dataclasses.replace(cfg, planner=resolve_planner(cfg, point_map=spec is None))
     if spec is not None:  # not a Point map: planned and scored through the spec (momo_rl.evaluation.spec)
         from momo_rl.evaluation.spec import run_spec
 

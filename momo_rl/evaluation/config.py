@@ -30,6 +30,10 @@ DECODERS = ("exact", "viterbi")  # --decode: momo_rl.planning.planner.LatentPlan
 # --planner: the latent chain's posterior mean, decoded (the paper), or the cheapest chain of support states
 # under the model at Δ (momo_rl.planning.support_graph); the second applies to MoMo and IvI only
 PLANNERS = ("gauss_markov", "support_graph")
+# Without --planner: the support graph on Point maps, where it moves the route and the path risk with Δ
+# (docs/experiments.md, "Planning over the support graph"); the latent chain on the other environments,
+# where the graph is unmeasured, and wherever a decoding flag asks for the chain's own decoding.
+POINT_DEFAULT_PLANNER = "support_graph"
 
 DEFAULT_RANGE_POINTS = 11
 # the RolloutConfig fields the closed-loop flags may set (momo_rl.evaluation.rollouts)
@@ -40,10 +44,11 @@ class EvaluationError(ConfigError):
     """Bad input to ``evaluate``: printed as one clear line, exit status 2."""
 
 
-def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str = "gauss_markov",
+def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str | None = "gauss_markov",
                    max_support: int | None = None) -> None:
-    """evaluate's decoding flags (also checked by scripts that pass them on), each error naming its flag."""
-    if planner not in PLANNERS:
+    """evaluate's decoding flags (also checked by scripts that pass them on), each error naming its flag
+    (``planner`` None: not given, see :func:`resolve_planner`)."""
+    if planner is not None and planner not in PLANNERS:
         raise EvaluationError(f"--planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
     if planner == "support_graph" and (decode != "exact" or knn != 1 or max_support is not None):
         raise EvaluationError("--planner support_graph plans over whole held-out trajectories and decodes "
@@ -54,6 +59,20 @@ def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str = 
         raise EvaluationError(f"--decode must be one of {', '.join(DECODERS)}, got {decode!r}")
     if not (math.isfinite(viterbi_weight) and viterbi_weight >= 0):
         raise EvaluationError(f"--viterbi-weight must be a finite number >= 0, got {viterbi_weight}")
+
+
+def uses_chain_decoding(decode: str, knn: int, viterbi_weight: float, max_support: int | None) -> bool:
+    """Whether a decoding flag departs from its default: those flags tune the latent chain's decoding."""
+    return decode != "exact" or knn != 1 or viterbi_weight != 0.0 or max_support is not None
+
+
+def resolve_planner(cfg: EvaluateConfig, point_map: bool) -> str:
+    """``--planner`` as given, else the default: the support graph on a Point map unless a decoding flag
+    asks for the latent chain, the latent chain elsewhere."""
+    if cfg.planner is not None:
+        return cfg.planner
+    chain = uses_chain_decoding(cfg.decode, cfg.knn, cfg.viterbi_weight, cfg.max_support)
+    return POINT_DEFAULT_PLANNER if point_map and not chain else "gauss_markov"
 
 
 def parse_deltas(spec: str) -> list[float]:
@@ -157,7 +176,7 @@ class EvaluateConfig:
     waypoints: int = 12  # per plan, as the paper
     knn: int = 1  # decode each waypoint to the mean of its k nearest (viterbi: its k candidates)
     decode: str = "exact"  # exact: nearest neighbour(s); viterbi: the chain most likely under A_Δ
-    planner: str = "gauss_markov"  # or support_graph (MoMo and IvI: momo_rl.planning.support_graph)
+    planner: str | None = None  # gauss_markov | support_graph (None: resolve_planner, per environment)
     viterbi_weight: float = 0.0  # viterbi: pull of each choice towards its own latent waypoint
     bootstrap: int = 1000  # resamples for the CIs
     max_support: int | None = None  # decode among a seeded subset of N held-out states (None: all)

@@ -25,7 +25,7 @@ from momo_rl.evaluation.metrics import (
 from momo_rl.evaluation.paths import PathGeometry, map_geometry, path_metrics
 from momo_rl.evaluation.queries import QuerySet, trajectory_states
 from momo_rl.evaluation.routes import RouteQueries, classify, route_summary
-from momo_rl.planning import MoMoPlanner
+from momo_rl.planning import MoMoPlanner, SupportGraphPlanner
 
 
 @dataclass
@@ -48,6 +48,7 @@ class MethodResult:
     route_labels: np.ndarray | None = None
     route_path: dict[str, np.ndarray] | None = None
     metrics: dict[str, Any] = field(default_factory=dict)
+    planner: str = "gauss_markov"  # which planner made the plans (retrieval: its IvI plans' planner)
 
 
 def plan_on_grid(planner: Any, queries: QuerySet, deltas: Sequence[float]) -> np.ndarray:
@@ -186,8 +187,6 @@ def make_planner(setup: OpenLoopSetup, rep: nn.Module, planner: str | None = Non
     has a latent chain and no Δ in its input (MoMo, IvI), else the latent chain."""
     kind = planner or setup.planner
     if kind == "support_graph" and rep.plans_by == "gauss_markov" and not rep.state_augmented:
-        from momo_rl.planning.support_graph import SupportGraphPlanner
-
         return SupportGraphPlanner(rep, setup.support_obs, setup._support_episode, setup.n_waypoints,
                                    position_dims=tuple(setup.plan_index), grid_map=setup.grid_map,
                                    device=setup.device)
@@ -201,6 +200,7 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
     """Plans of every query (and route query) at every Δ, their costs, paths, SSE and route labels
     (``planner``: as :func:`make_planner`)."""
     planner = make_planner(setup, rep, planner)
+    planned_by = "support_graph" if isinstance(planner, SupportGraphPlanner) else "gauss_markov"
     q = setup.queries.to(setup.device)
     plans = plan_on_grid(planner, q, setup.deltas)
     own, _ = planner.plan(q.start, q.goal, q.delta)
@@ -209,6 +209,7 @@ def run_method(setup: OpenLoopSetup, name: str, source: str, rep: nn.Module, tar
         name=name, kind=str(rep.kind), source=source, plans=plans,
         costs=waypoint_costs(setup, plans),
         sse=waypoint_sse(own, targets), sse_plans=own, path=plan_paths(setup, q.start, plans, q.goal),
+        planner=planned_by,
     )
     if setup.routes is not None and len(setup.routes):
         start, goal = route_observations(setup.routes, setup.support_obs.shape[-1], setup.plan_index)
@@ -328,6 +329,7 @@ def retrieval_result(setup: OpenLoopSetup, ivi_result: MethodResult) -> MethodRe
         name="retrieval", kind="retrieval", source=f"{ivi_result.source} + Δ-matched passages", plans=plans,
         costs=waypoint_costs(setup, plans),
         sse=np.full(len(q), np.nan), sse_plans=np.zeros((0,)), path=plan_paths(setup, q.start, plans, q.goal),
+        planner=ivi_result.planner,
     )
     if ivi_result.route_plans is not None and setup.routes is not None:
         start, goal = route_observations(setup.routes, plans.shape[-1], setup.plan_index)
@@ -348,6 +350,7 @@ def report_results(setup: OpenLoopSetup, results: Mapping[str, Sequence[MethodRe
             per_seed.append(r.metrics)
         report[name] = {
             "kind": seeds[0].kind,
+            "planner": seeds[0].planner,
             "checkpoints": [r.source for r in seeds],
             "summary": aggregate_seeds(per_seed, n_boot=setup.n_boot, seed=setup.seed),
             "seed_averaged": seed_averaged(setup, seeds),
