@@ -15,8 +15,12 @@ there is one, both execution layers (``none``: as decoded; ``grid_detour``) and 
                     "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}}
 
 (``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own),
-``<out>/behaviour.md`` and, per map, the figures under ``<out>/<map>/behaviour/``. The rows and the
-markdown come from ``momo_rl.evaluation.behaviour`` (which the Drone's ``scripts/reproduce.py`` uses too).
+``<out>/behaviour.md`` and, per map, the figures under ``<out>/<map>/behaviour/``. Each row records its
+``planner`` (evaluate's default: the support graph for MoMo and IvI on Point maps; ``--planner`` passes
+one on). A map with no evaluation under ``<runs>`` now keeps its committed rows and provenance (listed in
+the provenance's ``kept_from_earlier_runs``), so a rebuild on a machine without a map's runs drops nothing.
+The rows and the markdown come from ``momo_rl.evaluation.behaviour`` (which the Drone's
+``scripts/reproduce.py`` uses too).
 """
 
 from __future__ import annotations
@@ -195,7 +199,8 @@ def write_paper_table(maps: Sequence[str], cfg: BehaviourConfig) -> None:
         summary[map_name] = summary_from_metrics(json.loads(path.read_text()), str(path))
     summary = dict(sorted(summary.items()))
     (Path(cfg.out) / "summary.json").write_text(json.dumps(summary, indent=2, sort_keys=True))
-    title = "Point open-loop planning metrics, the paper's protocol (queries outside the decoding support)"
+    title = ("Point open-loop planning metrics, the paper's protocol (queries outside the decoding support; "
+             "MoMo and IvI by the planner behaviour.json records per row)")
     (Path(cfg.out) / "summary.md").write_text(markdown_report(summary, title=title))
 
 
