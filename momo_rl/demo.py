@@ -13,7 +13,7 @@ Steps, each by the project's own entry point (the same code as the command lines
    ``runs/demo/repr/momo``;
 3. tracker: ``train_tracker.py`` (goal-conditioned SAC, ``configs/tracker/point.yaml`` + overrides) into
    ``runs/demo/tracker``;
-4. ``evaluate --closed-loop`` into
+4. ``evaluate --closed-loop`` (MoMo planned over the support graph, evaluate's default on Point maps) into
    ``runs/demo/eval``: ``metrics.json``, ``plans.npz``, the PNG plots; then ``runs/demo/summary.json``.
 
 Pretrained checkpoints live in ``checkpoints/point/four_obstacles/``: ``momo.pt`` (a train_repr
