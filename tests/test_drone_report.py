@@ -227,10 +227,12 @@ def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path
     table = json.loads((out / "behaviour.json").read_text())
     assert table["bypass"] == old_row  # no evaluation of it now: kept as committed
     assert set(table["contour"]) == {"momo", "ivi_sa", "ivi"}  # re-evaluated: rebuilt, the stale row gone
-    assert table["contour"]["momo"]["planner"] == "support_graph" and table["contour"]["ivi"]["planner"] is None
+    assert table["contour"]["momo"]["planner"] == "support_graph"
+    assert table["contour"]["ivi"]["planner"] is None  # an evaluation before the planner was recorded
     assert set(json.loads((out / "summary.json").read_text())) == {"bypass", "contour"}
     provenance = json.loads((out / "behaviour_provenance.json").read_text())
-    assert provenance["kept_from_earlier_runs"] == ["bypass"] and provenance["by_map"]["bypass"] == {"run": "old"}
+    assert provenance["kept_from_earlier_runs"] == ["bypass"]
+    assert provenance["by_map"]["bypass"] == {"run": "old"}
     assert "kept the committed rows of bypass" in capsys.readouterr().out
     assert "| contour | momo | support_graph | 0.90" in (out / "behaviour.md").read_text()
     (out / "behaviour.json").write_text("{not json")  # a corrupt table is refused, and left as it is

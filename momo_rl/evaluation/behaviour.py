@@ -167,9 +167,9 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
     ]
     for map_name, methods in table.items():
         for name, e in methods.items():
-            safe = e["safe_route_frac"] or {}
+            safe, planner = e["safe_route_frac"] or {}, e.get("planner") or "—"
             lines.append(
-                f"| {map_name} | {name} | {e.get('planner') or '—'} | {_rho_cell(e)} | {_f(e['path_delta_c'])} | "
+                f"| {map_name} | {name} | {planner} | {_rho_cell(e)} | {_f(e['path_delta_c'])} | "
                 f"{_f(e['waypoint_rho'])} | {_f(e['leg_collision_frac'])} | {_f(e['route_change_frac'])} | "
                 f"{_f(safe.get('0'))} / {_f(safe.get('1'))} | {len(e['seeds'])} |"
             )
