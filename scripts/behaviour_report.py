@@ -250,7 +250,6 @@ def main(argv: Sequence[str] | None = None) -> int:
         print(f"[behaviour] kept the committed rows of {', '.join(sorted(kept))} (no evaluation under "
               f"{runs} now)", flush=True)
     (out / "behaviour.md").write_text(behaviour_markdown(table))
-    (out / "behaviour.md").write_text(behaviour_markdown(report["table"]))
     print((out / "behaviour.md").read_text())
     return 0
 

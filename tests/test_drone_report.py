@@ -234,7 +234,8 @@ def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path
     assert provenance["kept_from_earlier_runs"] == ["bypass"]
     assert provenance["by_map"]["bypass"] == {"run": "old"}
     assert "kept the committed rows of bypass" in capsys.readouterr().out
-    assert "| contour | momo | support_graph | 0.90" in (out / "behaviour.md").read_text()
+    markdown = (out / "behaviour.md").read_text()
+    assert "| contour | momo | support_graph | 0.90" in markdown and "| bypass | momo | — | 0.50" in markdown
     (out / "behaviour.json").write_text("{not json")  # a corrupt table is refused, and left as it is
     with pytest.raises(SystemExit, match="behaviour.json: not valid JSON"):
         report.main(argv)
