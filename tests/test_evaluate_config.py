@@ -159,3 +159,19 @@ def test_the_default_planner_follows_the_environment(options, point_map, planner
     cfg = EvaluateConfig(dataset="d", out="o", checkpoint=["c"], **options)
     cfg.validate()
     assert resolve_planner(cfg, point_map) == planner
+
+
+def test_graph_contrast_is_checked_and_belongs_to_the_support_graph() -> None:
+    for bad in (1.0, -0.1, float("nan")):
+        with pytest.raises(EvaluationError, match="--graph-contrast must be a number in"):
+            EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_contrast=bad).validate()
+    with pytest.raises(EvaluationError, match="support_graph only"):
+        EvaluateConfig(dataset="d", out="o", checkpoint=["c"], planner="gauss_markov",
+                       graph_contrast=0.5).validate()
+    cfg = EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_contrast=0.5)
+    assert resolve_planner(cfg, point_map=True) == "support_graph"
+    with pytest.raises(EvaluationError, match="add --planner support_graph"):
+        resolve_planner(cfg, point_map=False)  # the latent chain would ignore it: refused
+    with pytest.raises(EvaluationError, match="add --planner support_graph"):
+        resolve_planner(EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_contrast=0.5, knn=4),
+                        point_map=True)

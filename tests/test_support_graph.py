@@ -112,6 +112,25 @@ def test_a_delta_free_model_plans_the_same_at_every_delta() -> None:
     assert all(torch.equal(plans[0], p) for p in plans[1:])
 
 
+def test_contrast_weighs_the_part_of_the_energy_that_delta_adds() -> None:
+    """Zone edges cost w(Δ)²/2κ above their Δ-free part, whose floor over Δ is 0; every other edge's
+    energy is its own floor. At Δ = 0.97 the zone costs 0.1: less than the detour's extra length by
+    energy, more once contrast 0.9 keeps a tenth of the Δ-free part."""
+    obs, episode = two_routes()
+    plain = SupportGraphPlanner(ZoneModel(), obs, episode, config=GraphConfig(stride=1))
+    contrast = SupportGraphPlanner(ZoneModel(), obs, episode, config=GraphConfig(stride=1, contrast=0.9))
+    assert in_zone(plain.plan(*ENDS, 0.97)[0]).any() and not in_zone(contrast.plan(*ENDS, 0.97)[0]).any()
+    assert in_zone(contrast.plan(*ENDS, 1.0)[0]).any() and not in_zone(contrast.plan(*ENDS, 0.0)[0]).any()
+    floor = contrast.planner.edge_floor()
+    assert floor is not None and floor.shape == (len(contrast.planner.graph.src),) and (floor >= 0).all()
+    free = [SupportGraphPlanner(ZoneModel(conditioned=False), obs, episode,
+                                config=GraphConfig(stride=1, contrast=c)) for c in (0.0, 0.9)]
+    assert free[1].planner.edge_floor() is None  # a Δ-free model: the same plans with or without it
+    assert torch.equal(free[0].plan(*ENDS, 0.3)[0], free[1].plan(*ENDS, 0.3)[0])
+    with pytest.raises(ValueError, match="contrast"):
+        GraphConfig(contrast=1.0).validate()
+
+
 def test_it_runs_as_a_tensordict_module_batched_over_preferences() -> None:
     obs, episode = two_routes()
     planner = SupportGraphPlanner(ZoneModel(), obs, episode, n_waypoints=5, config=GraphConfig(stride=1))

@@ -96,6 +96,9 @@ def build_parser() -> argparse.ArgumentParser:
                    "chain of held-out states under the model at Δ; no Δ label is read) | gauss_markov (the "
                    "paper's latent chain, decoded; default elsewhere and with --decode, --knn, "
                    "--viterbi-weight or --max-support)")
+    p.add_argument("--graph-contrast", type=float, metavar="C",
+                   help="support graph: an edge costs E_Δ − C · (its least energy over Δ), C in [0, 1) "
+                   "(default 0: the energy)")
     p.add_argument("--viterbi-weight", type=float, metavar="W",
                    help="viterbi: pull of each choice towards its own latent waypoint (default 0)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
@@ -337,7 +340,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     setup = OpenLoopSetup(
         dataset, grid_map, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
         seed=cfg.seed, max_support=cfg.max_support, device=device, decode=cfg.decode,
-        viterbi_weight=cfg.viterbi_weight, planner=cfg.planner,
+        viterbi_weight=cfg.viterbi_weight, planner=cfg.planner, graph_contrast=cfg.graph_contrast,
         routes=_route_queries(cfg.routes or grid_map.name, grid_map, cfg.seed),
         alpha=float(dataset.meta.get("alpha", 0.9)),
     )
@@ -402,6 +405,7 @@ def _protocol(cfg: EvaluateConfig, dataset: Any, grid_map: Any, deltas: list[flo
         "decode": cfg.decode,
         "viterbi_weight": cfg.viterbi_weight,
         "planner": cfg.planner,
+        "graph_contrast": cfg.graph_contrast,
         "queries": len(queries),
         "queries_requested": cfg.queries,
         "query_candidates": queries.candidates,

@@ -69,10 +69,14 @@ def uses_chain_decoding(decode: str, knn: int, viterbi_weight: float, max_suppor
 def resolve_planner(cfg: EvaluateConfig, point_map: bool) -> str:
     """``--planner`` as given, else the default: the support graph on a Point map unless a decoding flag
     asks for the latent chain, the latent chain elsewhere."""
-    if cfg.planner is not None:
-        return cfg.planner
-    chain = uses_chain_decoding(cfg.decode, cfg.knn, cfg.viterbi_weight, cfg.max_support)
-    return POINT_DEFAULT_PLANNER if point_map and not chain else "gauss_markov"
+    planner = cfg.planner
+    if planner is None:
+        chain = uses_chain_decoding(cfg.decode, cfg.knn, cfg.viterbi_weight, cfg.max_support)
+        planner = POINT_DEFAULT_PLANNER if point_map and not chain else "gauss_markov"
+    if cfg.graph_contrast and planner != "support_graph":
+        raise EvaluationError("--graph-contrast applies to the support graph, and this run plans by the "
+                              "latent chain: add --planner support_graph")
+    return planner
 
 
 def parse_deltas(spec: str) -> list[float]:
@@ -178,6 +182,7 @@ class EvaluateConfig:
     decode: str = "exact"  # exact: nearest neighbour(s); viterbi: the chain most likely under A_Δ
     planner: str | None = None  # gauss_markov | support_graph (None: resolve_planner, per environment)
     viterbi_weight: float = 0.0  # viterbi: pull of each choice towards its own latent waypoint
+    graph_contrast: float = 0.0  # support_graph: weight off each edge's Δ-free energy (GraphConfig.contrast)
     bootstrap: int = 1000  # resamples for the CIs
     max_support: int | None = None  # decode among a seeded subset of N held-out states (None: all)
     plot_queries: int = 4
@@ -205,6 +210,10 @@ class EvaluateConfig:
             if getattr(self, name) < 1:
                 raise EvaluationError(f"--{name} must be >= 1, got {getattr(self, name)}")
         check_decoding(self.decode, self.knn, self.viterbi_weight, self.planner, self.max_support)
+        if not (math.isfinite(self.graph_contrast) and 0 <= self.graph_contrast < 1):
+            raise EvaluationError(f"--graph-contrast must be a number in [0, 1), got {self.graph_contrast}")
+        if self.graph_contrast and self.planner == "gauss_markov":
+            raise EvaluationError("--graph-contrast applies to --planner support_graph only")
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():

@@ -54,6 +54,7 @@ from momo_rl.preference import delta_key
 __all__ = ["GraphConfig", "GraphPlanner", "SupportGraph", "SupportGraphPlanner"]
 
 EMBED_CHUNK = 65536  # support rows per encoder call
+CONTRAST_DELTAS = tuple(float(d) for d in np.linspace(0.0, 1.0, 11))  # the grid of GraphConfig.contrast
 
 
 @dataclass(frozen=True)
@@ -65,6 +66,9 @@ class GraphConfig:
     stitch_radius: float = 0.25  # ... no farther than this (metres: below the thinnest wall)
     endpoint_k: int = 8  # nodes the start and the goal connect to
     queries_per_search: int = 8  # Dijkstra sources per call (bounds its [sources, nodes] arrays)
+    # An edge costs E_Δ(e) − contrast · min over a Δ grid of E_Δ'(e): above 0, the part of each
+    # transition's energy that no preference explains weighs less than the part Δ adds (0: the energy)
+    contrast: float = 0.0
 
     def validate(self) -> None:
         for name in ("stride", "stitch_k", "endpoint_k", "queries_per_search"):
@@ -75,6 +79,8 @@ class GraphConfig:
                 and self.stitch_radius > 0):
             raise ValueError(f"GraphConfig.stitch_radius must be a finite number > 0, "
                              f"got {self.stitch_radius!r}")
+        if not (isinstance(self.contrast, int | float) and 0 <= self.contrast < 1):
+            raise ValueError(f"GraphConfig.contrast must be a number in [0, 1), got {self.contrast!r}")
 
 
 def _node_rows(episode: np.ndarray, stride: int) -> np.ndarray:
@@ -169,10 +175,27 @@ class GraphPlanner(nn.Module):
         self.grid_map = grid_map
         self.kappa = _kappa(float(representation.norm_target))
         self._latents: LRUCache[float | None, tuple[Tensor, Tensor, Any]] = LRUCache(cache_size)
+        self._floor: Tensor | None = None
 
     def clear_cache(self) -> None:
         """Forget the per-Δ embeddings (after changing the representation's weights)."""
         self._latents.clear()
+        self._floor = None
+
+    def edge_floor(self) -> Tensor | None:
+        """Each support edge's least energy over ``CONTRAST_DELTAS`` (made once; None: contrast 0 or a
+        Δ-free model, whose energy is its own floor)."""
+        if self.graph.config.contrast == 0 or not self.representation.conditioned:
+            return None
+        if self._floor is None:
+            src, dst = torch.as_tensor(self.graph.src), torch.as_tensor(self.graph.dst)
+            floor = None
+            for d in CONTRAST_DELTAS:
+                z, A, _ = self.model_at(d)
+                e = transition_energy(z[src], z[dst], A, self.kappa)
+                floor = e if floor is None else torch.minimum(floor, e)
+            self._floor = floor
+        return self._floor
 
     def _apply(self, fn: Any, recurse: bool = True) -> GraphPlanner:  # .to(device) invalidates the cache
         super()._apply(fn, recurse)
@@ -202,6 +225,9 @@ class GraphPlanner(nn.Module):
         n, q = len(self.graph), z0.shape[0]
         src, dst = self.graph.src, self.graph.dst
         edges = transition_energy(z[torch.as_tensor(src)], z[torch.as_tensor(dst)], A, self.kappa)
+        floor = self.edge_floor()
+        if floor is not None:  # off the grid a Δ may dip below the floor: keep every cost >= 0
+            edges = (edges - self.graph.config.contrast * floor).clamp_min(0.0)
         s_rows = np.repeat(np.arange(q), s_near.shape[1])
         g_rows = np.repeat(np.arange(q), g_near.shape[1])
         from_start = transition_energy(z0[torch.as_tensor(s_rows)], z[torch.as_tensor(s_near.reshape(-1))],
