@@ -67,6 +67,7 @@ def variant_row(eval_dir: Path, method: str) -> dict[str, Any]:
         "decode": protocol.get("decode", "exact"), "knn": protocol.get("knn"),
         "viterbi_weight": protocol.get("viterbi_weight", 0.0),
         "planner": protocol.get("planner", "gauss_markov"), "queries": protocol.get("queries"),
+        "graph_contrast": protocol.get("graph_contrast"),  # None: an evaluation that did not record it
         "routes": (protocol.get("config") or {}).get("routes"), "eval_dir": str(eval_dir),
         "closed_loop": row.get("closed_loop") or {},
     }
