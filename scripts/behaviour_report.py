@@ -64,6 +64,7 @@ class BehaviourConfig:
     queries: int = 100
     bootstrap: int = 1000
     planner: str | None = None  # evaluate's --planner (None: its default, the support graph on Point maps)
+    graph_contrast: float = 0.0  # evaluate's --graph-contrast (the support graph's GraphConfig.contrast)
     collect_only: bool = False  # only rebuild the JSON from finished runs
 
     def validate(self) -> None:
@@ -112,6 +113,8 @@ def evaluate_argv(
     ]
     if cfg.planner:
         argv += ["--planner", cfg.planner]
+    if cfg.graph_contrast:
+        argv += ["--graph-contrast", str(cfg.graph_contrast)]
     named = [f"{m}={p}" for m, paths in found.items() if m != "ivi" for p in paths]
     if named:
         argv += ["--checkpoints", *named]
@@ -214,6 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queries", type=int, help="default 100")
     p.add_argument("--bootstrap", type=int, help="default 1000")
     p.add_argument("--planner", help="evaluate's --planner (default: evaluate's own, per map)")
+    p.add_argument("--graph-contrast", type=float, help="evaluate's --graph-contrast (default 0)")
     p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
     return p
 

@@ -210,6 +210,17 @@ def test_ablation_table_merges_variants_with_their_decoding(tmp_path, capsys):
                     "--out", str(out)])
 
 
+def test_the_behaviour_report_passes_the_planner_options_on(tmp_path):
+    report = load_script("scripts/behaviour_report.py")
+    found = {"momo": [tmp_path / "momo-s0"]}
+    plain = report.evaluate_argv("four_obstacles", found, tmp_path / "out", report.BehaviourConfig())
+    assert "--planner" not in plain and "--graph-contrast" not in plain  # evaluate's own defaults
+    cfg = report.parse_args(["--planner", "support_graph", "--graph-contrast", "0.9"])
+    argv = report.evaluate_argv("four_obstacles", found, tmp_path / "out", cfg)
+    assert argv[argv.index("--planner") + 1] == "support_graph"
+    assert argv[argv.index("--graph-contrast") + 1] == "0.9"
+
+
 def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path, capsys):
     report = load_script("scripts/behaviour_report.py")
     runs, out = tmp_path / "runs", tmp_path / "results"
