@@ -181,13 +181,12 @@ def collect(maps: Sequence[str], cfg: BehaviourConfig) -> dict[str, Any]:
 def committed(out: Path, name: str, fresh: Sequence[str]) -> dict[str, Any]:
     """The entries of ``out/name`` (a ``{map: ...}`` JSON, or its provenance's ``by_map``) of the maps with
     no evaluation under ``runs`` now, kept as they were so that a rebuild never drops a map's rows."""
-    path = out / name
-    if not path.exists():
-        return {}
+    from momo_rl.evaluation.report import ReportError, read_json
+
     try:
-        data = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"{path}: not valid JSON ({e}); restore it from git before a rebuild") from None
+        data = read_json(out / name)
+    except ReportError as e:
+        raise SystemExit(str(e)) from None  # nothing is written: the corrupt table stays as it is
     data = data.get("by_map", {}) if name == "behaviour_provenance.json" else data
     return {m: v for m, v in data.items() if m not in fresh}
 

@@ -248,6 +248,6 @@ def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path
     markdown = (out / "behaviour.md").read_text()
     assert "| contour | momo | support_graph | 0.90" in markdown and "| bypass | momo | — | 0.50" in markdown
     (out / "behaviour.json").write_text("{not json")  # a corrupt table is refused, and left as it is
-    with pytest.raises(SystemExit, match="behaviour.json: not valid JSON"):
+    with pytest.raises(SystemExit, match="behaviour.json is not valid JSON"):
         report.main(argv)
     assert (out / "behaviour.json").read_text() == "{not json"

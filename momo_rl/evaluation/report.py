@@ -166,7 +166,8 @@ def _facts(provenance: Mapping[str, Any]) -> list[str]:
     return lines
 
 
-def _read_json(path: Path) -> dict[str, Any]:
+def read_json(path: Path) -> dict[str, Any]:
+    """A JSON object from ``path`` ({} when missing or not an object); ``ReportError`` when corrupt."""
     if not path.exists():
         return {}
     try:
@@ -192,8 +193,8 @@ def write_report(
     """
     out_dir = Path(out_dir)
     if merge:
-        old_summary = _read_json(out_dir / "summary.json")
-        old_prov = _read_json(out_dir / "provenance.json")
+        old_summary = read_json(out_dir / "summary.json")
+        old_prov = read_json(out_dir / "provenance.json")
         by_env = dict(old_prov.get("by_env", {})) if isinstance(old_prov.get("by_env"), Mapping) else {}
         by_env.update({env: dict(provenance) for env in summary})
         summary = {**{e: m for e, m in old_summary.items() if e not in summary}, **summary}
@@ -225,7 +226,7 @@ def load_closed_loop_table(path: str | Path, method: str = "momo", layer: str = 
     """``{tracker: {spearman_delta_cvar, min_success, spearman_delta_steps, ..., control_fixed_plan_rho}}``
     of ``method``'s plans through execution ``layer`` ("none": as decoded), read from an
     ``evaluate --closed-loop`` metrics.json."""
-    metrics = _read_json(Path(path))
+    metrics = read_json(Path(path))
     table = ((metrics.get("closed_loop") or {}).get("table") or {}).get(method)
     if not isinstance(table, Mapping):
         raise ReportError(f"{path} has no closed-loop table for {method!r} "
@@ -239,8 +240,8 @@ def write_closed_loop_report(out_dir: str | Path, tables: Mapping[str, Mapping[s
     """``closed_loop.json`` ({env: {tracker: {...}}}, merged with an earlier one's other envs),
     ``closed_loop_provenance.json`` and ``closed_loop.md`` under ``out_dir``."""
     out_dir = Path(out_dir)
-    merged = {**_read_json(out_dir / "closed_loop.json"), **{e: dict(t) for e, t in tables.items()}}
-    old = _read_json(out_dir / "closed_loop_provenance.json").get("by_env", {})
+    merged = {**read_json(out_dir / "closed_loop.json"), **{e: dict(t) for e, t in tables.items()}}
+    old = read_json(out_dir / "closed_loop_provenance.json").get("by_env", {})
     by_env = {**(old if isinstance(old, Mapping) else {}), **{e: dict(provenance) for e in tables}}
     lines = ["# Point closed loop: MoMo plans executed as decoded by a tracker", "",
              "Spearman(Δ, realized CVaR_0.9) should be positive (higher Δ, more risk), success high at "
