@@ -25,8 +25,7 @@ from momo_rl.evaluation.metrics import (
 from momo_rl.evaluation.paths import PathGeometry, map_geometry, path_metrics
 from momo_rl.evaluation.queries import QuerySet, trajectory_states
 from momo_rl.evaluation.routes import RouteQueries, classify, route_summary
-from momo_rl.planning import MoMoPlanner, SupportGraphPlanner
-from momo_rl.planning.support_graph import GraphConfig
+from momo_rl.planning import GraphConfig, MoMoPlanner, SupportGraphPlanner
 
 
 @dataclass
