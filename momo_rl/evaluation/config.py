@@ -50,9 +50,9 @@ def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str | 
     (``planner`` None: not given, see :func:`resolve_planner`)."""
     if planner is not None and planner not in PLANNERS:
         raise EvaluationError(f"--planner must be one of {', '.join(PLANNERS)}, got {planner!r}")
-    if planner == "support_graph" and (decode != "exact" or knn != 1 or max_support is not None):
+    if planner == "support_graph" and uses_chain_decoding(decode, knn, viterbi_weight, max_support):
         raise EvaluationError("--planner support_graph plans over whole held-out trajectories and decodes "
-                              "nothing: drop --decode, --knn and --max-support")
+                              "nothing: drop --decode, --knn, --viterbi-weight and --max-support")
     if knn < 1:
         raise EvaluationError(f"--knn must be >= 1, got {knn}")
     if decode not in DECODERS:
