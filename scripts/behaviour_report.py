@@ -38,6 +38,7 @@ from typing import Any
 
 from momo_rl.config import flag_parser, list_flags, parse_command_line
 from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
+from momo_rl.evaluation.report import ReportError, read_json
 
 REPO = Path(__file__).resolve().parents[1]
 METHODS = ("momo", "ivi_sa", "pca_sa", "vip_sa")
@@ -181,8 +182,6 @@ def collect(maps: Sequence[str], cfg: BehaviourConfig) -> dict[str, Any]:
 def committed(out: Path, name: str, fresh: Sequence[str]) -> dict[str, Any]:
     """The entries of ``out/name`` (a ``{map: ...}`` JSON, or its provenance's ``by_map``) of the maps with
     no evaluation under ``runs`` now, kept as they were so that a rebuild never drops a map's rows."""
-    from momo_rl.evaluation.report import ReportError, read_json
-
     try:
         data = read_json(out / name)
     except ReportError as e:

@@ -46,8 +46,7 @@ def spec_setup(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]
         dataset, None, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
         decode=cfg.decode, viterbi_weight=cfg.viterbi_weight, planner=cfg.planner,
         graph_contrast=cfg.graph_contrast, seed=cfg.seed, max_support=cfg.max_support, device=cfg.device,
-        routes=None,
-        plan_index=spec.plan_index, alpha=float(dataset.meta.get("alpha", 0.9)),
+        routes=None, plan_index=spec.plan_index, alpha=float(dataset.meta.get("alpha", 0.9)),
         geometry=spec_geometry(spec), retrieval=False,
     )
 
