@@ -362,3 +362,18 @@ def test_encoder_at_one_delta_is_encode_at_that_delta(film_inner):
     torch.testing.assert_close(psi_ivi(obs), ivi.encode(obs).detach())
     with pytest.raises(ValueError, match=r"\[0, 1\]"):
         make_representation(ModelConfig(kind="ivi_sa", **SMALL)).encoder_at(float("nan"))
+
+
+def test_fourier_frequencies_below_one_separate_the_ends_of_the_preference_axis():
+    from momo_rl.models.conditioning import FourierFeatures
+    ends = torch.tensor([[0.0], [1.0]])
+    paper = FourierFeatures((1, 2))(ends)  # period 1: Δ = 0 and 1 differ in the raw Δ only
+    assert torch.allclose(paper[0, 1:], paper[1, 1:], atol=1e-6)
+    half = FourierFeatures((0.5, 1))(torch.linspace(0, 1, 21).unsqueeze(1))
+    assert (half[1:, 2] < half[:-1, 2]).all()  # cos πΔ: strictly decreasing, so no Δ shares features
+    assert (half[0, 1:] - half[-1, 1:]).abs().max() > 1.9
+    for bad in ([0.0], [-1.0], [float("nan")], [float("inf")]):
+        with pytest.raises(ValueError, match="fourier_frequencies"):
+            ModelConfig(fourier_frequencies=bad).validate()
+    m = make_representation(ModelConfig(kind="momo", fourier_frequencies=[0.5, 1], **SMALL))
+    assert m.encode(torch.randn(3, 4), 0.2).shape == (3, 4)

@@ -24,9 +24,9 @@ def mlp(in_dim: int, hidden: int, n_hidden: int, out_dim: int, activation: type[
 class FourierFeatures(nn.Module):
     """Δ [..., 1] → [Δ, sin 2πkΔ, cos 2πkΔ for k in frequencies]; counters the spectral bias towards Δ."""
 
-    def __init__(self, frequencies: Sequence[int] = (1, 2)):
+    def __init__(self, frequencies: Sequence[float] = (1, 2)):
         super().__init__()
-        self.frequencies = tuple(int(k) for k in frequencies)
+        self.frequencies = tuple(float(k) for k in frequencies)
         self.out_dim = 1 + 2 * len(self.frequencies)
 
     def forward(self, delta: Tensor) -> Tensor:
@@ -39,7 +39,7 @@ class FourierFeatures(nn.Module):
 class ConditionEmbedding(nn.Module):
     """Δ [..., 1] → e(Δ) [..., embed_dim], shared by the FiLM generator and by U, V."""
 
-    def __init__(self, frequencies: Sequence[int] = (1, 2), width: int = 16, n_hidden: int = 2,
+    def __init__(self, frequencies: Sequence[float] = (1, 2), width: int = 16, n_hidden: int = 2,
                  out_dim: int = 16, device: torch.device | str | None = None):
         super().__init__()
         self.features = FourierFeatures(frequencies)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 KINDS = ("momo", "ivi", "ivi_sa", "pca_sa", "vip_sa")
@@ -24,8 +25,10 @@ class ModelConfig:
     film_inner: bool = False
     film_width: int = 128
     film_layers: int = 5
-    # condition embedding: Fourier features [Δ, sin 2πkΔ, cos 2πkΔ for k in fourier_frequencies] → MLP
-    fourier_frequencies: list[int] = field(default_factory=lambda: [1, 2])
+    # condition embedding: Fourier features [Δ, sin 2πkΔ, cos 2πkΔ for k in fourier_frequencies] → MLP.
+    # Integer k (the paper's 1, 2) repeat with period 1, so Δ = 0 and Δ = 1 differ only in the raw Δ
+    # feature; a k < 1 (e.g. 0.5) gives a feature that is monotone over [0, 1] (docs/experiments.md)
+    fourier_frequencies: list[float] = field(default_factory=lambda: [1.0, 2.0])
     embed_width: int = 16
     embed_layers: int = 2
     embed_dim: int = 16
@@ -52,8 +55,8 @@ class ModelConfig:
             raise ValueError(f"model.rank must be in [1, latent_dim={self.latent_dim}], got {self.rank}")
         if self.norm_target <= 0:
             raise ValueError(f"model.norm_target must be > 0, got {self.norm_target}")
-        if any(k < 1 for k in self.fourier_frequencies):
-            raise ValueError(f"model.fourier_frequencies must be positive, got {self.fourier_frequencies}")
+        if not all(math.isfinite(k) and k > 0 for k in self.fourier_frequencies):
+            raise ValueError(f"model.fourier_frequencies must be finite and > 0, got {self.fourier_frequencies}")
 
     @property
     def input_dim(self) -> int:
