@@ -26,6 +26,9 @@ Only the critic and the states enter; the trajectories' Δ labels are reported b
 What the planner makes of it: :func:`waypoints_near_gates` is the share of plans' waypoints within a
 radius of a gate, per Δ. A critic can say "rare under this Δ" only as a latent distance; a planner that
 reads latent distance as time puts more waypoints into a passage that got longer, not fewer.
+:func:`route_margins` prices both routes of every route query under the support-graph planner (each
+route's least path energy, the other route's gates closed), so a route choice that goes the wrong way can
+be traced to the passage's own edges or to the many more edges of the longer route.
 """
 
 from __future__ import annotations
@@ -36,9 +39,13 @@ from typing import Any
 
 import numpy as np
 import torch
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
 from torch import Tensor, nn
 
-from momo_rl.evaluation.routes import RouteFamily, crosses
+from momo_rl.evaluation.open_loop import route_observations
+from momo_rl.evaluation.routes import RouteFamily, RouteQueries, crosses
+from momo_rl.planning.support_graph import GraphPlanner
 from momo_rl.preference import check_delta
 
 KINDS = ("risky", "safe")
@@ -180,3 +187,59 @@ def waypoints_near_gates(plans: np.ndarray, gates: np.ndarray, radius: float = 0
     if len(gates) == 0:
         return np.zeros(plans.shape[1])
     return (segment_distance(plans, np.asarray(gates, dtype=np.float64)) <= radius).mean(axis=(0, 2))
+
+
+def forced_route_costs(planner: GraphPlanner, start: Tensor, goal: Tensor, family: RouteFamily,
+                       delta: float) -> dict[str, dict[str, np.ndarray]]:
+    """What each route of a family costs the support-graph planner at one Δ: per kind ("risky", "safe"), the
+    least path energy [Q] from the starts to the goals [Q, obs_dim] with every support edge that crosses the
+    *other* kind's gates removed, and its number of edges [Q] (inf and -1 where no such path exists).
+
+    The planner takes the cheaper of the two, so their difference says whether a route choice is lost in
+    the passages (one route's few improbable transitions) or in the rest of the path (how many edges the
+    longer route adds, each at that Δ's price). Only support edges are removed: those joining a start or a
+    goal to its nearest nodes are kept as they are."""
+    graph = planner.query_graph(start, goal, delta).tocoo()
+    g, q = planner.graph, start.shape[0]
+    n = len(g)
+    support_edge = (graph.row < n) & (graph.col < n)
+    legs = np.stack([g.positions[np.minimum(graph.row, n - 1)], g.positions[np.minimum(graph.col, n - 1)]], 1)
+    out: dict[str, dict[str, np.ndarray]] = {}
+    for kind, other in (("risky", family.safe), ("safe", family.risky)):
+        keep = ~(support_edge & crosses(legs, other))
+        forced = csr_matrix((graph.data[keep], (graph.row[keep], graph.col[keep])), shape=graph.shape)
+        dist, pred = dijkstra(forced, directed=True, indices=n + np.arange(q), return_predecessors=True)
+        cost = dist[np.arange(q), n + q + np.arange(q)]
+        hops = np.full(q, -1)
+        for i in np.flatnonzero(np.isfinite(cost)):
+            node, hops[i] = n + q + i, 0
+            while node != n + i:
+                node, hops[i] = int(pred[i, node]), hops[i] + 1
+        out[kind] = {"cost": cost, "hops": hops}
+    return out
+
+
+def route_margins(planner: GraphPlanner, queries: RouteQueries, obs_dim: int, deltas: list[float],
+                  plan_index: tuple[int, int] = (0, 1)) -> list[dict[str, Any]]:
+    """Per family and Δ: the median safe − risky path energy of its route queries, the share whose safe route
+    is the cheaper (the share a support-graph plan sends the safe way, up to ties and 'other' routes), and
+    each route's median energy and edge count. JSON-ready."""
+    check_delta(list(deltas), "deltas")
+    start, goal = route_observations(queries, obs_dim, plan_index)
+    result = []
+    for index, family in enumerate(queries.families):
+        rows = torch.as_tensor(np.flatnonzero(queries.family == index))
+        entry: dict[str, Any] = {"family": family.name, "deltas": [float(d) for d in deltas]}
+        for key in ("margin_median", "safe_cheaper_share", "risky_cost_median", "safe_cost_median",
+                    "risky_hops_median", "safe_hops_median"):
+            entry[key] = []
+        for d in deltas:
+            c = forced_route_costs(planner, start[rows], goal[rows], family, float(d))
+            margin = c["safe"]["cost"] - c["risky"]["cost"]
+            entry["margin_median"].append(round(float(np.median(margin)), 4))
+            entry["safe_cheaper_share"].append(round(float(np.mean(margin < 0)), 4))
+            for kind in KINDS:
+                entry[f"{kind}_cost_median"].append(round(float(np.median(c[kind]["cost"])), 4))
+                entry[f"{kind}_hops_median"].append(float(np.median(c[kind]["hops"])))
+        result.append(entry)
+    return result

@@ -6,7 +6,9 @@
 writes ``OUT/analysis.json`` (deltas, knn_overlap, distance_spearman, procrustes, film_norm_by_delta,
 transition_fro_by_delta, latent_mean_square_by_delta, protocol, command) and ``OUT/analysis.png``.
 ``--routes MAP|FILE`` adds ``passages``: the critic's log-ratios of the route file's gate crossings at
-each Δ (``momo_rl.passages``). An existing analysis.json is kept unless ``--overwrite``.
+each Δ (``momo_rl.passages``); with ``--route-margins`` also ``route_margins``: what each route of the
+route queries costs the support-graph planner per Δ (``--graph-contrast C``). An existing analysis.json is
+kept unless ``--overwrite``.
 """
 
 from __future__ import annotations
@@ -27,10 +29,13 @@ from momo_rl.analysis import AnalysisProtocol, analyze, plot_analysis  # noqa: E
 from momo_rl.checkpoint import CheckpointError, load_representation  # noqa: E402
 from momo_rl.config import flag_parser, git_commit, parse_command_line  # noqa: E402
 from momo_rl.data.dataset import load_dataset  # noqa: E402
+from momo_rl.envs.maps import load_map  # noqa: E402
 from momo_rl.evaluation.cli import parse_deltas  # noqa: E402
-from momo_rl.evaluation.routes import load_routes  # noqa: E402
+from momo_rl.evaluation.paths import map_geometry  # noqa: E402
+from momo_rl.evaluation.routes import load_routes, sample_route_queries  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
-from momo_rl.passages import KINDS, PassageProtocol, passage_log_ratios  # noqa: E402
+from momo_rl.passages import KINDS, PassageProtocol, passage_log_ratios, route_margins  # noqa: E402
+from momo_rl.planning.support_graph import GraphConfig, GraphPlanner  # noqa: E402
 
 SPLITS = ("held", "train")
 
@@ -51,6 +56,10 @@ class AnalyzeConfig:
     # passage log-ratios (momo_rl.passages) of a route file's families: a map name or a YAML path; "" = off
     routes: str = ""
     passage_offset: int = 10  # steps either side of a gate crossing
+    # also each route's least path energy under the support-graph planner (momo_rl.passages.route_margins)
+    # on the route queries of --routes, the split as the support; at this GraphConfig.contrast
+    route_margins: bool = False
+    graph_contrast: float = 0.0
     threads: int = 1
     overwrite: bool = False
 
@@ -60,6 +69,9 @@ class AnalyzeConfig:
             raise ValueError(f"the following arguments are required: {', '.join(missing)}")
         if self.split not in SPLITS:
             raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
+        if self.route_margins and not self.routes:
+            raise ValueError("--route-margins needs --routes MAP|FILE (the route queries it prices)")
+        GraphConfig(contrast=self.graph_contrast).validate()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -78,6 +90,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also the critic's log-ratios of this route file's gate crossings (default: off)")
     p.add_argument("--passage-offset", type=int, dest="passage_offset",
                    help="steps either side of a gate crossing (default 10)")
+    p.add_argument("--route-margins", action="store_true", dest="route_margins",
+                   help="also price each route of the --routes queries under the support-graph planner")
+    p.add_argument("--graph-contrast", type=float, dest="graph_contrast",
+                   help="GraphConfig.contrast of that planner (default 0)")
     p.add_argument("--threads", type=int, help="default 1")
     p.add_argument("--overwrite", action="store_true")
     return p
@@ -104,6 +120,22 @@ def _passages(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, ob
             for family in families]
 
 
+def _route_margins(cfg: AnalyzeConfig, representation: torch.nn.Module, data: Any, obs: torch.Tensor,
+                   deltas: list[float]) -> list[dict[str, Any]] | None:
+    """Each route's least path energy per Δ under the support-graph planner (None when off)."""
+    if not cfg.route_margins:
+        return None
+    map_name = data.meta.get("map")
+    if not map_name:
+        raise ValueError(f"--route-margins needs a Point map dataset; {cfg.dataset} records no map")
+    queries = sample_route_queries(load_routes(cfg.routes), map_geometry(load_map(map_name)).clearance,
+                                   seed=cfg.seed)
+    planner = GraphPlanner(representation, obs, data.td["episode"].reshape(-1),
+                           config=GraphConfig(contrast=cfg.graph_contrast))
+    return [dict(entry, graph_contrast=cfg.graph_contrast)
+            for entry in route_margins(planner, queries, int(representation.obs_dim), deltas)]
+
+
 def main(argv: list[str] | None = None) -> int:
     cfg = parse_args(argv)
     torch.set_num_threads(cfg.threads)
@@ -120,6 +152,7 @@ def main(argv: list[str] | None = None) -> int:
         obs = data.td["observation"].float()  # one float copy of the split, for both analyses
         result = analyze(representation, obs, protocol)
         passages = _passages(cfg, representation, data, obs, list(protocol.deltas))
+        margins = _route_margins(cfg, representation, data, obs, list(protocol.deltas))
     except (ValueError, OSError, CheckpointError) as e:  # bad arguments, data or checkpoint: one line
         print(f"error: {e}", file=sys.stderr)
         return 2
@@ -131,6 +164,8 @@ def main(argv: list[str] | None = None) -> int:
     report = result.to_json(command)
     if passages is not None:
         report["passages"] = passages
+    if margins is not None:
+        report["route_margins"] = margins
     atomic_write_json(out / "analysis.json", report)
     plot_analysis(result, out / "analysis.png", title=f"{representation.kind}: {cfg.checkpoint}")
     far = len(result.deltas) - 1
@@ -144,6 +179,10 @@ def main(argv: list[str] | None = None) -> int:
         if "risky_minus_safe_contrast" in family:
             difference = family["risky_minus_safe_contrast"]
             print(f"passages {family['family']}: risky − safe contrast {difference:+.2f} nats")
+    for family in margins or []:
+        shares = zip(family["deltas"], family["safe_cheaper_share"])
+        print(f"route margins {family['family']}: safe route the cheaper at Δ "
+              + ", ".join(f"{d:g}: {share:.2f}" for d, share in shares))
     print(f"wrote {out / 'analysis.json'} and {out / 'analysis.png'}")
     return 0
 

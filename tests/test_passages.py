@@ -109,7 +109,7 @@ def test_bad_protocol_and_deltas_are_named():
 
 def test_script_adds_passages_for_a_route_file(tmp_path, capsys):
     from momo_rl.checkpoint import save_checkpoint
-    from momo_rl.config import to_dict
+    from momo_rl.config import UsageExit, to_dict
     from momo_rl.data.dataset import load_dataset, write_dataset
     from momo_rl.data.synthetic import random_walk_transitions
 
@@ -142,6 +142,12 @@ def test_script_adds_passages_for_a_route_file(tmp_path, capsys):
     assert "passages line/risky" in capsys.readouterr().out
     assert script.main([*base, "--out", str(tmp_path / "bad"), "--routes", "no_such_map"]) == 2
     assert "no route file" in capsys.readouterr().err
+    assert not (tmp_path / "bad" / "analysis.json").exists()
+    with pytest.raises(UsageExit, match="--route-margins needs --routes"):
+        script.main([*base, "--out", str(tmp_path / "bad"), "--route-margins"])
+    margins = [*base, "--out", str(tmp_path / "bad"), "--routes", str(routes), "--route-margins"]
+    assert script.main(margins) == 2
+    assert "synthetic" in capsys.readouterr().err  # no Point map of that name to draw route queries in
     assert not (tmp_path / "bad" / "analysis.json").exists()
     _check_passage_table(tmp_path, routes, x, capsys)
 

@@ -168,3 +168,26 @@ def test_an_unreachable_goal_names_its_query() -> None:
     planner = GraphPlanner(ZoneModel(), torch.cat([obs[:41], far]), apart, config=GraphConfig(stride=1))
     with pytest.raises(ValueError, match="query 0: its goal is not reachable"):
         planner(ENDS[0], torch.tensor([[4.0, 10.0, 0.0, 0.0]]), torch.tensor([0.5]))
+
+
+def test_forced_route_costs_price_each_route_and_the_planner_takes_the_cheaper() -> None:
+    from momo_rl.evaluation.routes import RouteFamily, RouteQueries
+    from momo_rl.passages import forced_route_costs, route_margins
+
+    obs, episode = two_routes()
+    gates = dict(risky=np.array([[[2.25, -0.6], [2.25, 0.6]]]), safe=np.array([[[2.25, 1.5], [2.25, 2.5]]]))
+    family = RouteFamily("toy", (0, 0, 1, 1), (3, 0, 4, 1), 1, **gates)
+    queries = RouteQueries([family], np.array([[0.0, 0.0]]), np.array([[4.0, 0.0]]), np.zeros(1, dtype=int))
+    planner = GraphPlanner(ZoneModel(), obs, episode, n_waypoints=6)
+    for delta, cheaper in ((0.0, "safe"), (1.0, "risky")):
+        costs = forced_route_costs(planner, *ENDS, family, delta)
+        assert costs[cheaper]["cost"][0] < costs[{"safe": "risky", "risky": "safe"}[cheaper]]["cost"][0]
+        assert costs["safe"]["hops"][0] > costs["risky"]["hops"][0] > 0  # the detour has more edges
+        assert bool(in_zone(planner(*ENDS, torch.tensor([delta]))[0]).any()) == (cheaper == "risky")
+    zone_price = forced_route_costs(planner, *ENDS, family, 0.0)["risky"]["cost"][0] \
+        - forced_route_costs(planner, *ENDS, family, 1.0)["risky"]["cost"][0]
+    assert zone_price == pytest.approx(2 * 10.0 ** 2 * (C + 1) / (2 * C), rel=0.05)  # in and out of the zone
+    margins = route_margins(planner, queries, 4, [0.0, 1.0])[0]
+    assert margins["safe_cheaper_share"] == [1.0, 0.0] and margins["margin_median"][0] < 0
+    flat = route_margins(GraphPlanner(ZoneModel(conditioned=False), obs, episode), queries, 4, [0.0, 1.0])[0]
+    assert flat["margin_median"][0] == flat["margin_median"][1]  # a Δ-free model: the same prices at every Δ

@@ -56,7 +56,8 @@ class ModelConfig:
         if self.norm_target <= 0:
             raise ValueError(f"model.norm_target must be > 0, got {self.norm_target}")
         if not all(math.isfinite(k) and k > 0 for k in self.fourier_frequencies):
-            raise ValueError(f"model.fourier_frequencies must be finite and > 0, got {self.fourier_frequencies}")
+            raise ValueError(f"model.fourier_frequencies must be finite and > 0, "
+                             f"got {self.fourier_frequencies}")
 
     @property
     def input_dim(self) -> int:

@@ -266,16 +266,23 @@ class GraphPlanner(nn.Module):
         at = arc[-1] * np.arange(1, n + 1) / (n + 1)
         return path[(np.searchsorted(arc[1:-1], at)).clip(0, len(path) - 1)]
 
-    def plan_nodes(self, start: Tensor, goal: Tensor, delta: float, n: int) -> tuple[np.ndarray, Tensor]:
-        """Waypoint nodes [Q, n] and their ψ_Δ [Q, n, d] for starts and goals [Q, obs_dim] at one Δ."""
+    def query_graph(self, start: Tensor, goal: Tensor, delta: float) -> csr_matrix:
+        """The weighted graph at one Δ with starts and goals [Q, obs_dim] joined: nodes 0..N-1 are the
+        support's, N + q query q's start and N + Q + q its goal (what Dijkstra searches)."""
         z, A, encode = self.model_at(delta)
         with torch.no_grad():
             ends = encode(torch.cat([start, goal]).to(self.node_obs)).double()
         z0, zg = ends.split(start.shape[0])
         dims = self.graph.position_dims
         s_pos, g_pos = start[:, dims].cpu().double().numpy(), goal[:, dims].cpu().double().numpy()
-        graph = self._costs(z, A, z0, zg, self.graph.nearest(s_pos), self.graph.nearest(g_pos))
-        paths = self._paths(graph, start.shape[0])
+        return self._costs(z, A, z0, zg, self.graph.nearest(s_pos), self.graph.nearest(g_pos))
+
+    def plan_nodes(self, start: Tensor, goal: Tensor, delta: float, n: int) -> tuple[np.ndarray, Tensor]:
+        """Waypoint nodes [Q, n] and their ψ_Δ [Q, n, d] for starts and goals [Q, obs_dim] at one Δ."""
+        z = self.model_at(delta)[0]
+        dims = self.graph.position_dims
+        s_pos, g_pos = start[:, dims].cpu().double().numpy(), goal[:, dims].cpu().double().numpy()
+        paths = self._paths(self.query_graph(start, goal, delta), start.shape[0])
         nodes = np.stack([self._waypoint_nodes(p, s, g, n) for p, s, g in zip(paths, s_pos, g_pos)])
         return nodes, z[torch.as_tensor(nodes)]
 
