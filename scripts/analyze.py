@@ -60,6 +60,7 @@ class AnalyzeConfig:
     # on the route queries of --routes, the split as the support; at this GraphConfig.contrast
     route_margins: bool = False
     graph_contrast: float = 0.0
+    graph_excess_power: float = 1.0  # GraphConfig.excess_power of that planner
     threads: int = 1
     overwrite: bool = False
 
@@ -71,7 +72,7 @@ class AnalyzeConfig:
             raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
         if self.route_margins and not self.routes:
             raise ValueError("--route-margins needs --routes MAP|FILE (the route queries it prices)")
-        GraphConfig(contrast=self.graph_contrast).validate()
+        GraphConfig(contrast=self.graph_contrast, excess_power=self.graph_excess_power).validate()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -94,6 +95,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="also price each route of the --routes queries under the support-graph planner")
     p.add_argument("--graph-contrast", type=float, dest="graph_contrast",
                    help="GraphConfig.contrast of that planner (default 0)")
+    p.add_argument("--graph-excess-power", type=float, dest="graph_excess_power",
+                   help="GraphConfig.excess_power of that planner (default 1)")
     p.add_argument("--threads", type=int, help="default 1")
     p.add_argument("--overwrite", action="store_true")
     return p
@@ -130,9 +133,9 @@ def _route_margins(cfg: AnalyzeConfig, representation: torch.nn.Module, data: An
         raise ValueError(f"--route-margins needs a Point map dataset; {cfg.dataset} records no map")
     queries = sample_route_queries(load_routes(cfg.routes), map_geometry(load_map(map_name)).clearance,
                                    seed=cfg.seed)
-    planner = GraphPlanner(representation, obs, data.td["episode"].reshape(-1),
-                           config=GraphConfig(contrast=cfg.graph_contrast))
-    return [dict(entry, graph_contrast=cfg.graph_contrast)
+    graph = GraphConfig(contrast=cfg.graph_contrast, excess_power=cfg.graph_excess_power)
+    planner = GraphPlanner(representation, obs, data.td["episode"].reshape(-1), config=graph)
+    return [dict(entry, graph_contrast=cfg.graph_contrast, graph_excess_power=cfg.graph_excess_power)
             for entry in route_margins(planner, queries, int(representation.obs_dim), deltas)]
 
 

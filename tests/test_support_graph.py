@@ -191,3 +191,27 @@ def test_forced_route_costs_price_each_route_and_the_planner_takes_the_cheaper()
     assert margins["safe_cheaper_share"] == [1.0, 0.0] and margins["margin_median"][0] < 0
     flat = route_margins(GraphPlanner(ZoneModel(conditioned=False), obs, episode), queries, 4, [0.0, 1.0])[0]
     assert flat["margin_median"][0] == flat["margin_median"][1]  # a Δ-free model: the same prices at every Δ
+
+
+def test_excess_power_charges_the_part_delta_adds_superlinearly() -> None:
+    from momo_rl.evaluation.routes import RouteFamily
+    from momo_rl.passages import forced_route_costs
+
+    obs, episode = two_routes()
+    family = RouteFamily("toy", (0, 0, 1, 1), (3, 0, 4, 1), 1, risky=np.array([[[2.25, -0.6], [2.25, 0.6]]]),
+                         safe=np.array([[[2.25, 1.5], [2.25, 2.5]]]))
+
+    def zone_price(model: nn.Module, power: float) -> float:
+        planner = GraphPlanner(model, obs, episode, config=GraphConfig(excess_power=power))
+        at = [forced_route_costs(planner, *ENDS, family, d)["risky"]["cost"][0] for d in (0.0, 1.0)]
+        return float(at[0] - at[1])
+
+    step = 10.0 ** 2 * (C + 1) / (2 * C)  # entering or leaving the zone at Δ = 0: w² / 2κ over its floor
+    assert zone_price(ZoneModel(), 1.0) == pytest.approx(2 * step, rel=0.05)
+    assert zone_price(ZoneModel(), 2.0) == pytest.approx(2 * step ** 2, rel=0.05)
+    flat = ZoneModel(conditioned=False)  # a Δ-free model has no excess: its plans ignore the power
+    planners = [GraphPlanner(flat, obs, episode, config=GraphConfig(excess_power=p)) for p in (1.0, 3.0)]
+    assert torch.equal(planners[0](*ENDS, torch.tensor([0.0]))[0], planners[1](*ENDS, torch.tensor([0.0]))[0])
+    for bad in (0.5, float("inf"), float("nan")):
+        with pytest.raises(ValueError, match="excess_power"):
+            GraphConfig(excess_power=bad).validate()

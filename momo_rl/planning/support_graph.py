@@ -69,6 +69,10 @@ class GraphConfig:
     # An edge costs E_Δ(e) − contrast · min over a Δ grid of E_Δ'(e): above 0, the part of each
     # transition's energy that no preference explains weighs less than the part Δ adds (0: the energy)
     contrast: float = 0.0
+    # Above 1, an edge costs (1 − contrast) · floor + (E_Δ − floor) ** excess_power: the part Δ adds is
+    # charged superlinearly, so one improbable passage outweighs a small rise spread over a long route
+    # (route margins, docs/experiments.md); 1: the cost above. A Δ-free model's excess is 0 at every edge
+    excess_power: float = 1.0
 
     def validate(self) -> None:
         for name in ("stride", "stitch_k", "endpoint_k", "queries_per_search"):
@@ -81,6 +85,9 @@ class GraphConfig:
                              f"got {self.stitch_radius!r}")
         if not (isinstance(self.contrast, int | float) and 0 <= self.contrast < 1):
             raise ValueError(f"GraphConfig.contrast must be a number in [0, 1), got {self.contrast!r}")
+        if not (isinstance(self.excess_power, int | float) and 1 <= self.excess_power < math.inf):
+            raise ValueError(f"GraphConfig.excess_power must be a finite number >= 1, "
+                             f"got {self.excess_power!r}")
 
 
 def _node_rows(episode: np.ndarray, stride: int) -> np.ndarray:
@@ -183,9 +190,10 @@ class GraphPlanner(nn.Module):
         self._floor = None
 
     def edge_floor(self) -> Tensor | None:
-        """Each support edge's least energy over ``CONTRAST_DELTAS`` (made once; None: contrast 0 or a
-        Δ-free model, whose energy is its own floor)."""
-        if self.graph.config.contrast == 0 or not self.representation.conditioned:
+        """Each support edge's least energy over ``CONTRAST_DELTAS`` (made once; None: contrast 0 and
+        excess_power 1, or a Δ-free model, whose energy is its own floor)."""
+        cfg = self.graph.config
+        if (cfg.contrast == 0 and cfg.excess_power == 1) or not self.representation.conditioned:
             return None
         if self._floor is None:
             src, dst = torch.as_tensor(self.graph.src), torch.as_tensor(self.graph.dst)
@@ -225,9 +233,11 @@ class GraphPlanner(nn.Module):
         n, q = len(self.graph), z0.shape[0]
         src, dst = self.graph.src, self.graph.dst
         edges = transition_energy(z[torch.as_tensor(src)], z[torch.as_tensor(dst)], A, self.kappa)
-        floor = self.edge_floor()
-        if floor is not None:  # off the grid a Δ may dip below the floor: keep every cost >= 0
-            edges = (edges - self.graph.config.contrast * floor).clamp_min(0.0)
+        floor, cfg = self.edge_floor(), self.graph.config
+        if floor is not None and cfg.excess_power == 1:  # off the grid a Δ may dip below the floor: cost >= 0
+            edges = (edges - cfg.contrast * floor).clamp_min(0.0)
+        elif floor is not None:
+            edges = (1 - cfg.contrast) * floor + (edges - floor).clamp_min(0.0) ** cfg.excess_power
         s_rows = np.repeat(np.arange(q), s_near.shape[1])
         g_rows = np.repeat(np.arange(q), g_near.shape[1])
         from_start = transition_energy(z0[torch.as_tensor(s_rows)], z[torch.as_tensor(s_near.reshape(-1))],
