@@ -202,11 +202,12 @@ def forced_route_costs(planner: GraphPlanner, start: Tensor, goal: Tensor, famil
     graph = planner.query_graph(start, goal, delta).tocoo()
     g, q = planner.graph, start.shape[0]
     n = len(g)
-    support_edge = (graph.row < n) & (graph.col < n)
-    legs = np.stack([g.positions[np.minimum(graph.row, n - 1)], g.positions[np.minimum(graph.col, n - 1)]], 1)
+    support_edge = np.flatnonzero((graph.row < n) & (graph.col < n))
+    legs = np.stack([g.positions[graph.row[support_edge]], g.positions[graph.col[support_edge]]], 1)
     out: dict[str, dict[str, np.ndarray]] = {}
     for kind, other in (("risky", family.safe), ("safe", family.risky)):
-        keep = ~(support_edge & crosses(legs, other))
+        keep = np.ones(graph.nnz, dtype=bool)
+        keep[support_edge[crosses(legs, other)]] = False
         forced = csr_matrix((graph.data[keep], (graph.row[keep], graph.col[keep])), shape=graph.shape)
         dist, pred = dijkstra(forced, directed=True, indices=n + np.arange(q), return_predecessors=True)
         cost = dist[np.arange(q), n + q + np.arange(q)]
