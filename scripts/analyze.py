@@ -7,7 +7,8 @@ writes ``OUT/analysis.json`` (deltas, knn_overlap, distance_spearman, procrustes
 transition_fro_by_delta, latent_mean_square_by_delta, protocol, command) and ``OUT/analysis.png``.
 ``--routes MAP|FILE`` adds ``passages``: the critic's log-ratios of the route file's gate crossings at
 each Δ (``momo_rl.passages``); with ``--route-margins`` also ``route_margins``: what each route of the
-route queries costs the support-graph planner per Δ (``--graph-contrast C``). An existing analysis.json is
+route queries costs the support-graph planner per Δ (``--graph-contrast C``, ``--graph-excess-power p``,
+``--graph-edge-cost energy|softmax``). An existing analysis.json is
 kept unless ``--overwrite``.
 """
 
@@ -35,7 +36,7 @@ from momo_rl.evaluation.paths import map_geometry  # noqa: E402
 from momo_rl.evaluation.routes import load_routes, sample_route_queries  # noqa: E402
 from momo_rl.io import atomic_write_json  # noqa: E402
 from momo_rl.passages import KINDS, PassageProtocol, passage_log_ratios, route_margins  # noqa: E402
-from momo_rl.planning.support_graph import GraphConfig, GraphPlanner  # noqa: E402
+from momo_rl.planning.support_graph import EDGE_COSTS, GraphConfig, GraphPlanner  # noqa: E402
 
 SPLITS = ("held", "train")
 
@@ -61,6 +62,7 @@ class AnalyzeConfig:
     route_margins: bool = False
     graph_contrast: float = 0.0
     graph_excess_power: float = 1.0  # GraphConfig.excess_power of that planner
+    graph_edge_cost: str = "energy"  # GraphConfig.edge_cost of that planner
     threads: int = 1
     overwrite: bool = False
 
@@ -72,7 +74,11 @@ class AnalyzeConfig:
             raise ValueError(f"split must be one of {', '.join(SPLITS)}, got {self.split!r}")
         if self.route_margins and not self.routes:
             raise ValueError("--route-margins needs --routes MAP|FILE (the route queries it prices)")
-        GraphConfig(contrast=self.graph_contrast, excess_power=self.graph_excess_power).validate()
+        self.graph_config().validate()
+
+    def graph_config(self) -> GraphConfig:
+        return GraphConfig(contrast=self.graph_contrast, excess_power=self.graph_excess_power,
+                           edge_cost=self.graph_edge_cost)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -97,6 +103,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="GraphConfig.contrast of that planner (default 0)")
     p.add_argument("--graph-excess-power", type=float, dest="graph_excess_power",
                    help="GraphConfig.excess_power of that planner (default 1)")
+    p.add_argument("--graph-edge-cost", choices=EDGE_COSTS, dest="graph_edge_cost",
+                   help="GraphConfig.edge_cost of that planner (default energy)")
     p.add_argument("--threads", type=int, help="default 1")
     p.add_argument("--overwrite", action="store_true")
     return p
@@ -133,9 +141,9 @@ def _route_margins(cfg: AnalyzeConfig, representation: torch.nn.Module, data: An
         raise ValueError(f"--route-margins needs a Point map dataset; {cfg.dataset} records no map")
     queries = sample_route_queries(load_routes(cfg.routes), map_geometry(load_map(map_name)).clearance,
                                    seed=cfg.seed)
-    graph = GraphConfig(contrast=cfg.graph_contrast, excess_power=cfg.graph_excess_power)
-    planner = GraphPlanner(representation, obs, data.td["episode"].reshape(-1), config=graph)
-    return [dict(entry, graph_contrast=cfg.graph_contrast, graph_excess_power=cfg.graph_excess_power)
+    planner = GraphPlanner(representation, obs, data.td["episode"].reshape(-1), config=cfg.graph_config())
+    return [dict(entry, graph_contrast=cfg.graph_contrast, graph_excess_power=cfg.graph_excess_power,
+                 graph_edge_cost=cfg.graph_edge_cost)
             for entry in route_margins(planner, queries, int(representation.obs_dim), deltas)]
 
 

@@ -215,3 +215,38 @@ def test_excess_power_charges_the_part_delta_adds_superlinearly() -> None:
     for bad in (0.5, float("inf"), float("nan")):
         with pytest.raises(ValueError, match="excess_power"):
             GraphConfig(excess_power=bad).validate()
+
+
+def test_source_logsumexp_matches_a_dense_logsumexp_and_cancels_a_per_source_offset() -> None:
+    from momo_rl.planning.support_graph import source_logsumexp
+
+    src = torch.tensor([0, 0, 2, 2, 2, 3])
+    values = torch.tensor([1.0, -2.0, 700.0, 699.0, -5.0, 0.5], dtype=torch.float64)
+    out = source_logsumexp(values, src, 5)
+    assert out[0] == pytest.approx(float(torch.logsumexp(values[:2], 0)))
+    assert out[2] == pytest.approx(float(torch.logsumexp(values[2:5], 0)))  # no overflow at 700
+    assert out[3] == pytest.approx(0.5) and out[1] == -np.inf and out[4] == -np.inf
+    offset = torch.tensor([3.0, 0.0, -40.0, 7.0, 0.0], dtype=torch.float64)[src]
+    shifted = source_logsumexp(values + offset, src, 5)
+    torch.testing.assert_close((values + offset) - shifted[src], values - out[src])
+
+
+def test_softmax_edge_cost_is_a_random_walk_and_keeps_the_route_choice() -> None:
+    obs, episode = two_routes()
+    planner = GraphPlanner(ZoneModel(), obs, episode, n_waypoints=8,
+                           config=GraphConfig(stride=1, edge_cost="softmax"))
+    src = torch.as_tensor(planner.graph.src)
+    for d in (0.0, 0.5, 1.0):
+        z, A, _ = planner.model_at(d)
+        cost, log_norm = planner._support_costs(z, A)
+        assert log_norm is not None and (cost >= 0).all()
+        walk = torch.zeros(len(planner.graph), dtype=cost.dtype).index_add_(0, src, (-cost).exp())
+        sources = torch.unique(src)
+        torch.testing.assert_close(walk[sources], torch.ones(len(sources), dtype=cost.dtype))
+    cautious, bold = (planner(*ENDS, torch.tensor([d]))[0] for d in (0.0, 1.0))
+    assert not in_zone(cautious).any() and in_zone(bold).any()
+    flat = GraphPlanner(ZoneModel(conditioned=False), obs, episode, config=GraphConfig(edge_cost="softmax"))
+    plans = [flat(*ENDS, torch.tensor([d]))[0] for d in (0.0, 0.4, 1.0)]
+    assert all(torch.equal(plans[0], p) for p in plans[1:])
+    with pytest.raises(ValueError, match="edge_cost"):
+        GraphConfig(edge_cost="sum").validate()

@@ -54,6 +54,7 @@ from momo_rl.preference import delta_key
 __all__ = ["GraphConfig", "GraphPlanner", "SupportGraph", "SupportGraphPlanner"]
 
 EMBED_CHUNK = 65536  # support rows per encoder call
+EDGE_COSTS = ("energy", "softmax")
 CONTRAST_DELTAS = tuple(float(d) for d in np.linspace(0.0, 1.0, 11))  # the grid of GraphConfig.contrast
 
 
@@ -73,6 +74,11 @@ class GraphConfig:
     # charged superlinearly, so one improbable passage outweighs a small rise spread over a long route
     # (route margins, docs/experiments.md); 1: the cost above. A Δ-free model's excess is 0 at every edge
     excess_power: float = 1.0
+    # "energy": an edge costs its energy e_Δ. "softmax": it costs −log of its share of its source's out-edges
+    # under exp(−e_Δ), the step of a random walk on the graph. The critic is learned up to a term in the
+    # source (and Δ) alone, which "energy" sums once per node along a path, so a rise of that term at some Δ
+    # taxes long routes; "softmax" cancels it. contrast and excess_power then act on these costs
+    edge_cost: str = "energy"
 
     def validate(self) -> None:
         for name in ("stride", "stitch_k", "endpoint_k", "queries_per_search"):
@@ -88,6 +94,8 @@ class GraphConfig:
         if not (isinstance(self.excess_power, int | float) and 1 <= self.excess_power < math.inf):
             raise ValueError(f"GraphConfig.excess_power must be a finite number >= 1, "
                              f"got {self.excess_power!r}")
+        if self.edge_cost not in EDGE_COSTS:
+            raise ValueError(f"GraphConfig.edge_cost must be one of {EDGE_COSTS}, got {self.edge_cost!r}")
 
 
 def _node_rows(episode: np.ndarray, stride: int) -> np.ndarray:
@@ -145,6 +153,15 @@ class SupportGraph:
         return np.asarray(idx).reshape(len(positions), k)
 
 
+def source_logsumexp(values: Tensor, src: Tensor, n: int) -> Tensor:
+    """log Σ exp(values) over the edges [E] of each of n sources: [n], −inf for a source without edges."""
+    top = torch.full((n,), -math.inf, dtype=values.dtype, device=values.device)
+    top = top.scatter_reduce(0, src, values, "amax")
+    shift = torch.where(torch.isfinite(top), top, torch.zeros_like(top))  # stable, and no inf − inf
+    total = torch.zeros_like(top).index_add_(0, src, (values - shift[src]).exp())
+    return shift + total.log()
+
+
 def _check_representation(representation: nn.Module) -> None:
     check_representation_attributes(representation)
     if representation.plans_by != "gauss_markov" or representation.state_augmented:
@@ -196,11 +213,10 @@ class GraphPlanner(nn.Module):
         if (cfg.contrast == 0 and cfg.excess_power == 1) or not self.representation.conditioned:
             return None
         if self._floor is None:
-            src, dst = torch.as_tensor(self.graph.src), torch.as_tensor(self.graph.dst)
             floor = None
             for d in CONTRAST_DELTAS:
                 z, A, _ = self.model_at(d)
-                e = transition_energy(z[src], z[dst], A, self.kappa)
+                e = self._support_costs(z, A)[0]
                 floor = e if floor is None else torch.minimum(floor, e)
             self._floor = floor
         return self._floor
@@ -227,12 +243,22 @@ class GraphPlanner(nn.Module):
 
         return self._latents.get_or_make(key, make)
 
+    def _support_costs(self, z: Tensor, A: Tensor) -> tuple[Tensor, Tensor | None]:
+        """Each support edge's cost [E] at one Δ by ``GraphConfig.edge_cost`` (before contrast and
+        excess_power), and for "softmax" each node's log-normalizer [N] (−inf: a node without out-edges)."""
+        src, dst = torch.as_tensor(self.graph.src), torch.as_tensor(self.graph.dst)
+        energy = transition_energy(z[src], z[dst], A, self.kappa)
+        if self.graph.config.edge_cost == "energy":
+            return energy, None
+        log_norm = source_logsumexp(-energy, src, len(self.graph))
+        return (energy + log_norm[src]).clamp_min(0.0), log_norm
+
     def _costs(self, z: Tensor, A: Tensor, z0: Tensor, zg: Tensor, s_near: np.ndarray, g_near: np.ndarray
                ) -> csr_matrix:
         """The graph at one Δ with every query's start (node N + q) and goal (node N + Q + q) joined."""
         n, q = len(self.graph), z0.shape[0]
         src, dst = self.graph.src, self.graph.dst
-        edges = transition_energy(z[torch.as_tensor(src)], z[torch.as_tensor(dst)], A, self.kappa)
+        edges, log_norm = self._support_costs(z, A)
         floor, cfg = self.edge_floor(), self.graph.config
         if floor is not None and cfg.excess_power == 1:  # off the grid a Δ may dip below the floor: cost >= 0
             edges = (edges - cfg.contrast * floor).clamp_min(0.0)
@@ -244,6 +270,10 @@ class GraphPlanner(nn.Module):
                                        A, self.kappa)
         to_goal = transition_energy(z[torch.as_tensor(g_near.reshape(-1))], zg[torch.as_tensor(g_rows)],
                                     A, self.kappa)
+        if log_norm is not None:  # a start's steps share its endpoint edges; a goal joins its node's others
+            from_start = from_start + torch.logsumexp(-from_start.reshape(q, -1), 1).repeat_interleave(
+                s_near.shape[1])
+            to_goal = to_goal + torch.logaddexp(log_norm[torch.as_tensor(g_near.reshape(-1))], -to_goal)
         rows = np.concatenate([src, n + s_rows, g_near.reshape(-1)])
         cols = np.concatenate([dst, s_near.reshape(-1), n + q + g_rows])
         # a zero-energy edge is still an edge: keep every weight above 0
