@@ -68,6 +68,8 @@ def variant_row(eval_dir: Path, method: str) -> dict[str, Any]:
         "viterbi_weight": protocol.get("viterbi_weight", 0.0),
         "planner": protocol.get("planner", "gauss_markov"), "queries": protocol.get("queries"),
         "graph_contrast": protocol.get("graph_contrast"),  # None: an evaluation that did not record it
+        "graph_excess_power": protocol.get("graph_excess_power", 1.0),  # 1, "energy": before they existed
+        "graph_edge_cost": protocol.get("graph_edge_cost", "energy"),
         "routes": (protocol.get("config") or {}).get("routes"), "eval_dir": str(eval_dir),
         "closed_loop": row.get("closed_loop") or {},
     }

@@ -66,6 +66,8 @@ class BehaviourConfig:
     bootstrap: int = 1000
     planner: str | None = None  # evaluate's --planner (None: its default, the support graph on Point maps)
     graph_contrast: float = 0.0  # evaluate's --graph-contrast (the support graph's GraphConfig.contrast)
+    graph_excess_power: float = 1.0  # evaluate's --graph-excess-power (GraphConfig.excess_power)
+    graph_edge_cost: str = "energy"  # evaluate's --graph-edge-cost (GraphConfig.edge_cost)
     collect_only: bool = False  # only rebuild the JSON from finished runs
 
     def validate(self) -> None:
@@ -116,6 +118,10 @@ def evaluate_argv(
         argv += ["--planner", cfg.planner]
     if cfg.graph_contrast:
         argv += ["--graph-contrast", str(cfg.graph_contrast)]
+    if cfg.graph_excess_power != 1.0:
+        argv += ["--graph-excess-power", str(cfg.graph_excess_power)]
+    if cfg.graph_edge_cost != "energy":
+        argv += ["--graph-edge-cost", cfg.graph_edge_cost]
     named = [f"{m}={p}" for m, paths in found.items() if m != "ivi" for p in paths]
     if named:
         argv += ["--checkpoints", *named]
@@ -216,6 +222,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--bootstrap", type=int, help="default 1000")
     p.add_argument("--planner", help="evaluate's --planner (default: evaluate's own, per map)")
     p.add_argument("--graph-contrast", type=float, help="evaluate's --graph-contrast (default 0)")
+    p.add_argument("--graph-excess-power", type=float, help="evaluate's --graph-excess-power (default 1)")
+    p.add_argument("--graph-edge-cost", help="evaluate's --graph-edge-cost (default energy)")
     p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
     return p
 

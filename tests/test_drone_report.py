@@ -219,6 +219,11 @@ def test_the_behaviour_report_passes_the_planner_options_on(tmp_path):
     argv = report.evaluate_argv("four_obstacles", found, tmp_path / "out", cfg)
     assert argv[argv.index("--planner") + 1] == "support_graph"
     assert argv[argv.index("--graph-contrast") + 1] == "0.9"
+    assert "--graph-excess-power" not in argv and "--graph-edge-cost" not in argv
+    cfg = report.parse_args(["--graph-excess-power", "2", "--graph-edge-cost", "softmax"])
+    argv = report.evaluate_argv("four_obstacles", found, tmp_path / "out", cfg)
+    assert argv[argv.index("--graph-excess-power") + 1] == "2.0"
+    assert argv[argv.index("--graph-edge-cost") + 1] == "softmax"
 
 
 def test_a_rebuild_keeps_the_committed_rows_of_maps_it_did_not_evaluate(tmp_path, capsys):

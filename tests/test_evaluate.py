@@ -209,11 +209,14 @@ def test_the_support_graph_planner_runs_beside_the_latent_baselines(workspace, c
     chain."""
     out = workspace["root"] / "graph"
     rc = cli(workspace, "--checkpoints momo={momo} ivi_sa={ivi_sa} --ivi {ivi} --dataset {data} "
-             "--delta 0..1:3 --queries 4 --waypoints 6 --bootstrap 20 --plot-queries 0 --graph-contrast 0.5",
+             "--delta 0..1:3 --queries 4 --waypoints 6 --bootstrap 20 --plot-queries 0 --graph-contrast 0.5 "
+             "--graph-excess-power 2 --graph-edge-cost softmax",
              "--out", str(out))
     assert rc == 0, capsys.readouterr().err
     metrics = strict_json(out / "metrics.json")
     assert metrics["protocol"]["planner"] == "support_graph" and metrics["protocol"]["graph_contrast"] == 0.5
+    protocol = metrics["protocol"]
+    assert protocol["graph_excess_power"] == 2.0 and protocol["graph_edge_cost"] == "softmax"
     assert metrics["methods"]["momo"]["planner"] == "support_graph"
     assert metrics["methods"]["ivi_sa"]["planner"] == "gauss_markov"
     assert set(metrics["methods"]) == {"momo", "ivi_sa", "ivi", "retrieval"}

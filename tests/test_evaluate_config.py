@@ -175,3 +175,26 @@ def test_graph_contrast_is_checked_and_belongs_to_the_support_graph() -> None:
     with pytest.raises(EvaluationError, match="add --planner support_graph"):
         resolve_planner(EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_contrast=0.5, knn=4),
                         point_map=True)
+
+
+def test_graph_excess_power_and_edge_cost_are_checked_and_belong_to_the_support_graph() -> None:
+    from momo_rl.evaluation.config import GRAPH_EDGE_COSTS
+    from momo_rl.planning.support_graph import EDGE_COSTS, GraphConfig
+
+    assert GRAPH_EDGE_COSTS == EDGE_COSTS
+    for bad in (0.5, float("inf"), float("nan")):
+        with pytest.raises(EvaluationError, match="--graph-excess-power must be a finite number >= 1"):
+            EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_excess_power=bad).validate()
+    with pytest.raises(EvaluationError, match="--graph-edge-cost must be one of energy, softmax"):
+        EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_edge_cost="sum").validate()
+    with pytest.raises(EvaluationError, match="--graph-edge-cost applies to --planner support_graph only"):
+        EvaluateConfig(dataset="d", out="o", checkpoint=["c"], planner="gauss_markov",
+                       graph_edge_cost="softmax").validate()
+    cfg = EvaluateConfig(dataset="d", out="o", checkpoint=["c"], graph_excess_power=2.0,
+                         graph_edge_cost="softmax")
+    cfg.validate()
+    assert cfg.graph_flags() == ["--graph-excess-power", "--graph-edge-cost"]
+    GraphConfig(**cfg.graph_options()).validate()  # every option is a GraphConfig field
+    with pytest.raises(EvaluationError, match="--graph-excess-power, --graph-edge-cost applies to the"):
+        resolve_planner(cfg, point_map=False)
+    assert EvaluateConfig(dataset="d", out="o", checkpoint=["c"]).graph_flags() == []

@@ -99,6 +99,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--graph-contrast", type=float, metavar="C",
                    help="support graph: an edge costs E_Δ − C · (its least energy over Δ), C in [0, 1) "
                    "(default 0: the energy)")
+    p.add_argument("--graph-excess-power", type=float, metavar="P",
+                   help="support graph: above 1, the part of an edge's energy that Δ adds (over its least "
+                   "over Δ) is raised to the power P (default 1: off)")
+    p.add_argument("--graph-edge-cost", metavar="energy|softmax",
+                   help="support graph: an edge costs its energy (default) or −log of its share of its "
+                   "source's out-edges under exp(−energy) (softmax: a random walk's step)")
     p.add_argument("--viterbi-weight", type=float, metavar="W",
                    help="viterbi: pull of each choice towards its own latent waypoint (default 0)")
     p.add_argument("--bootstrap", type=int, help="bootstrap resamples for the CIs (default 1000)")
@@ -340,7 +346,7 @@ def run(cfg: EvaluateConfig) -> dict[str, Any]:
     setup = OpenLoopSetup(
         dataset, grid_map, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
         seed=cfg.seed, max_support=cfg.max_support, device=device, decode=cfg.decode,
-        viterbi_weight=cfg.viterbi_weight, planner=cfg.planner, graph_contrast=cfg.graph_contrast,
+        viterbi_weight=cfg.viterbi_weight, planner=cfg.planner, graph=cfg.graph_options(),
         routes=_route_queries(cfg.routes or grid_map.name, grid_map, cfg.seed),
         alpha=float(dataset.meta.get("alpha", 0.9)),
     )
@@ -406,6 +412,8 @@ def _protocol(cfg: EvaluateConfig, dataset: Any, grid_map: Any, deltas: list[flo
         "viterbi_weight": cfg.viterbi_weight,
         "planner": cfg.planner,
         "graph_contrast": cfg.graph_contrast,
+        "graph_excess_power": cfg.graph_excess_power,
+        "graph_edge_cost": cfg.graph_edge_cost,
         "queries": len(queries),
         "queries_requested": cfg.queries,
         "query_candidates": queries.candidates,

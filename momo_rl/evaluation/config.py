@@ -26,6 +26,10 @@ import numpy as np
 from momo_rl.config import ConfigError
 from momo_rl.preference import check_delta
 
+# GraphConfig.edge_cost's choices (momo_rl.planning.support_graph.EDGE_COSTS, which imports torch; a test
+# checks the two agree)
+GRAPH_EDGE_COSTS = ("energy", "softmax")
+
 DECODERS = ("exact", "viterbi")  # --decode: momo_rl.planning.planner.LatentPlanner's decode modes
 # --planner: the latent chain's posterior mean, decoded (the paper), or the cheapest chain of support states
 # under the model at Δ (momo_rl.planning.support_graph); the second applies to MoMo and IvI only
@@ -73,8 +77,9 @@ def resolve_planner(cfg: EvaluateConfig, point_map: bool) -> str:
     if planner is None:
         chain = uses_chain_decoding(cfg.decode, cfg.knn, cfg.viterbi_weight, cfg.max_support)
         planner = POINT_DEFAULT_PLANNER if point_map and not chain else "gauss_markov"
-    if cfg.graph_contrast and planner != "support_graph":
-        raise EvaluationError("--graph-contrast applies to the support graph, and this run plans by the "
+    flags = cfg.graph_flags()
+    if flags and planner != "support_graph":
+        raise EvaluationError(f"{', '.join(flags)} applies to the support graph, and this run plans by the "
                               "latent chain: add --planner support_graph")
     return planner
 
@@ -183,6 +188,8 @@ class EvaluateConfig:
     planner: str | None = None  # gauss_markov | support_graph (None: resolve_planner, per environment)
     viterbi_weight: float = 0.0  # viterbi: pull of each choice towards its own latent waypoint
     graph_contrast: float = 0.0  # support_graph: weight off each edge's Δ-free energy (GraphConfig.contrast)
+    graph_excess_power: float = 1.0  # support_graph: GraphConfig.excess_power
+    graph_edge_cost: str = "energy"  # support_graph: GraphConfig.edge_cost (energy | softmax)
     bootstrap: int = 1000  # resamples for the CIs
     max_support: int | None = None  # decode among a seeded subset of N held-out states (None: all)
     plot_queries: int = 4
@@ -193,6 +200,18 @@ class EvaluateConfig:
     out: str = ""  # required: output directory (refused if it exists)
     overwrite: bool = False
     closed_loop: ClosedLoopOptions = field(default_factory=ClosedLoopOptions)
+
+    def graph_flags(self) -> list[str]:
+        """The support-graph flags given away from their defaults (they need that planner)."""
+        given = {"--graph-contrast": self.graph_contrast != 0.0,
+                 "--graph-excess-power": self.graph_excess_power != 1.0,
+                 "--graph-edge-cost": self.graph_edge_cost != "energy"}
+        return [flag for flag, on in given.items() if on]
+
+    def graph_options(self) -> dict[str, float | str]:
+        """The support graph's GraphConfig fields that these flags set (``GraphConfig(**options)``)."""
+        return {"contrast": self.graph_contrast, "excess_power": self.graph_excess_power,
+                "edge_cost": self.graph_edge_cost}
 
     def validate(self) -> None:
         """Every check that needs no heavy import nor the file system's output folder (``EvaluationError``,
@@ -212,8 +231,14 @@ class EvaluateConfig:
         check_decoding(self.decode, self.knn, self.viterbi_weight, self.planner, self.max_support)
         if not (math.isfinite(self.graph_contrast) and 0 <= self.graph_contrast < 1):
             raise EvaluationError(f"--graph-contrast must be a number in [0, 1), got {self.graph_contrast}")
-        if self.graph_contrast and self.planner == "gauss_markov":
-            raise EvaluationError("--graph-contrast applies to --planner support_graph only")
+        if not (math.isfinite(self.graph_excess_power) and self.graph_excess_power >= 1):
+            raise EvaluationError(f"--graph-excess-power must be a finite number >= 1, "
+                                  f"got {self.graph_excess_power}")
+        if self.graph_edge_cost not in GRAPH_EDGE_COSTS:
+            raise EvaluationError(f"--graph-edge-cost must be one of {', '.join(GRAPH_EDGE_COSTS)}, "
+                                  f"got {self.graph_edge_cost!r}")
+        if self.graph_flags() and self.planner == "gauss_markov":
+            raise EvaluationError(f"{', '.join(self.graph_flags())} applies to --planner support_graph only")
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():

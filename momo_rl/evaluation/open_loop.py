@@ -132,7 +132,7 @@ class OpenLoopSetup:
     decode: str = "exact"  # or "viterbi" (the planner's decode modes that need no index)
     viterbi_weight: float = 0.0
     planner: str = "gauss_markov"  # or "support_graph" (MoMo and IvI; the others keep the latent chain)
-    graph_contrast: float = 0.0  # support_graph: GraphConfig.contrast
+    graph: dict[str, Any] = field(default_factory=dict)  # support_graph: GraphConfig's fields (else its own)
     n_boot: int = 1000
     seed: int = 0
     max_support: int | None = None
@@ -190,7 +190,7 @@ def make_planner(setup: OpenLoopSetup, rep: nn.Module, planner: str | None = Non
     if kind == "support_graph" and rep.plans_by == "gauss_markov" and not rep.state_augmented:
         return SupportGraphPlanner(rep, setup.support_obs, setup._support_episode, setup.n_waypoints,
                                    position_dims=tuple(setup.plan_index), grid_map=setup.grid_map,
-                                   config=GraphConfig(contrast=setup.graph_contrast), device=setup.device)
+                                   config=GraphConfig(**setup.graph), device=setup.device)
     return MoMoPlanner(rep, setup.support_obs, setup.support_delta, setup.n_waypoints, knn=setup.knn,
                        grid_map=setup.grid_map, device=setup.device, decode=setup.decode,
                        viterbi_weight=setup.viterbi_weight)

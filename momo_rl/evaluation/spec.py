@@ -45,7 +45,7 @@ def spec_setup(cfg: EvaluateConfig, dataset: Any, spec: Any, deltas: list[float]
     return OpenLoopSetup(
         dataset, None, queries, deltas, n_waypoints=cfg.waypoints, knn=cfg.knn, n_boot=cfg.bootstrap,
         decode=cfg.decode, viterbi_weight=cfg.viterbi_weight, planner=cfg.planner,
-        graph_contrast=cfg.graph_contrast, seed=cfg.seed, max_support=cfg.max_support, device=cfg.device,
+        graph=cfg.graph_options(), seed=cfg.seed, max_support=cfg.max_support, device=cfg.device,
         routes=None, plan_index=spec.plan_index, alpha=float(dataset.meta.get("alpha", 0.9)),
         geometry=spec_geometry(spec), retrieval=False,
     )
@@ -102,7 +102,8 @@ def protocol(cfg: EvaluateConfig, dataset: Any, spec: Any, setup: Any, sse_refer
         "env_spec": spec.name, "map": dataset.meta.get("map"), "plan_index": list(spec.plan_index),
         "deltas": list(setup.deltas), "delta_spec": cfg.delta, "n_waypoints": cfg.waypoints,
         "knn": cfg.knn, "decode": cfg.decode, "viterbi_weight": cfg.viterbi_weight, "planner": cfg.planner,
-        "graph_contrast": cfg.graph_contrast,
+        "graph_contrast": cfg.graph_contrast, "graph_excess_power": cfg.graph_excess_power,
+        "graph_edge_cost": cfg.graph_edge_cost,
         "queries": len(q), "queries_requested": cfg.queries, "query_candidates": q.candidates,
         "query_trajectories": [int(i) for i in q.trajectory],
         "query_source": "held-out trajectories: start τ[0], goal τ[-1]; SSE at each one's own Δ",
