@@ -34,7 +34,7 @@ from momo_rl.cli_errors import run_cli
 from momo_rl.config import parse_config, split_argv, to_dict
 from momo_rl.data import shards
 from momo_rl.data.dataset import DATASET_FILES, DATASET_PROGRAM, load_dataset, write_dataset
-from momo_rl.data.scaler import DeltaScaler
+from momo_rl.data.scaler import ZERO_RISK, DeltaScaler
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
 from momo_rl.io import ExistsError, check_output_path, check_overwrite, hold_lock, remove_stale_partials
 from momo_rl.runs import describe_machine
@@ -52,6 +52,9 @@ class GenerateConfig:
     scaler: str = "quantile"  # Δ scaler: "quantile" | "minmax" | "clipped" (see momo_rl/data/scaler.py)
     held_fraction: float = 0.1  # held-out trajectories per risk level (the planner's decoding support)
     scaler_from: str | None = None  # a checkpoint or dataset whose fitted Δ scaler labels this dataset
+    # label of a cost-free trajectory: "lowest" (0, the paper's) | "uniform" (a seeded draw from [0, 1]: it
+    # reveals no preference; momo_rl.data.scaler.preference_labels)
+    zero_risk: str = "lowest"
     collect: CollectConfig = field(default_factory=CollectConfig)
     # sharded generation (momo_rl/data/shards.py): "i/N" collects part i of N, unlabelled, into out;
     # merge_shards="a,b,..." labels the merged parts into the dataset the one-process run writes
@@ -65,6 +68,8 @@ class GenerateConfig:
             raise ValueError(f"held_fraction must lie in (0, 1), got {self.held_fraction}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
+        if self.zero_risk not in ZERO_RISK:
+            raise ValueError(f"zero_risk must be one of {', '.join(ZERO_RISK)}, got {self.zero_risk!r}")
         self.collect.validate()
         if self.shard:
             shards.parse_shard(self.shard)
@@ -144,6 +149,7 @@ def generate(cfg: GenerateConfig, show_progress: bool = True) -> Path:
         seed=cfg.seed,
         metadata=_dataset_metadata(cfg, spec, stats, collect_s),
         overwrite=cfg.overwrite,
+        zero_risk=cfg.zero_risk,
     )
     write_s = time.perf_counter() - t1
     summary = {

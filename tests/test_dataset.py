@@ -69,7 +69,7 @@ def test_metadata(written):
     assert meta["scaler"]["kind"] == "quantile" and ds.scaler.kind == "quantile"
     assert meta["counts"]["train"] == {"trajectories": ds.num_trajectories, "transitions": len(ds)}
     assert ds.content_hash == meta["content_hash"]["train"] != meta["content_hash"]["held"]
-    assert meta["obs_dim"] == 4 and meta["action_dim"] == 2
+    assert meta["obs_dim"] == 4 and meta["action_dim"] == 2 and meta["zero_risk"] == "lowest"
     json.dumps(meta)
 
 
@@ -235,3 +235,42 @@ def test_to_device_copies(written):
     ds = load_dataset(written, "held")
     moved = ds.to("cpu")
     assert len(moved) == len(ds) and moved.content_hash == ds.content_hash
+
+
+def test_cost_free_trajectories_are_labelled_lowest_or_uniformly_at_random() -> None:
+    from momo_rl.data.scaler import preference_labels
+
+    cvar = torch.cat([torch.zeros(400), torch.linspace(0.1, 2.0, 100)])
+    train = torch.ones(500, dtype=torch.bool)
+    train[::10] = False
+    lowest = preference_labels(cvar, train, DeltaScaler("quantile"))
+    assert (lowest[:400] == 0).all()  # the paper's labels: Δ = 0 is the cost-free point mass
+    uniform = preference_labels(cvar, train, DeltaScaler("quantile"), "uniform", seed=3)
+    free = uniform[:400]
+    assert 0.0 <= float(free.min()) and float(free.max()) <= 1.0 and 0.4 < float(free.mean()) < 0.6
+    assert float((free < 0.1).float().mean()) < 0.2  # no point mass left at 0
+    assert torch.equal(uniform, preference_labels(cvar, train, DeltaScaler("quantile"), "uniform", seed=3))
+    other_seed = preference_labels(cvar, train, DeltaScaler("quantile"), "uniform", seed=4)
+    assert not torch.equal(uniform, other_seed)
+    # the others keep their order and span [0, 1] on their own: the least costly is the lowest Δ
+    assert float(uniform[400]) == 0.0 and float(uniform[-1]) == 1.0 and (uniform[400:].diff() >= 0).all()
+    with pytest.raises(ValueError, match="zero_risk must be one of"):
+        preference_labels(cvar, train, DeltaScaler("quantile"), "random")
+    with pytest.raises(ValueError, match="positive CVaR"):
+        preference_labels(torch.zeros(10), torch.ones(10, dtype=torch.bool), DeltaScaler(), "uniform")
+
+
+def test_write_dataset_records_its_zero_risk_labels(source, tmp_path) -> None:
+    transitions, risk = source
+    transitions = transitions.clone()
+    costs = transitions["next", "cost"]
+    episode = transitions["episode"].reshape(-1)
+    costs[episode % 4 == 0] = 0.0  # every fourth trajectory is cost-free
+    path = write_dataset(tmp_path / "zu", transitions, risk, zero_risk="uniform")
+    ds = load_dataset(path)
+    assert ds.meta["zero_risk"] == "uniform"
+    free = ds.traj["cvar"].reshape(-1) <= 0
+    assert free.any() and (ds.traj["delta"].reshape(-1)[free] > 0).any()
+    with pytest.raises(ValueError, match="zero_risk"):
+        write_dataset(tmp_path / "bad", transitions, risk, zero_risk="sometimes")
+    assert not (tmp_path / "bad").exists()

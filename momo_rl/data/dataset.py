@@ -27,7 +27,7 @@ from tensordict import TensorDict, TensorDictBase
 from torch import Tensor
 
 from momo_rl.data.cvar import segment_cvar
-from momo_rl.data.scaler import DeltaScaler
+from momo_rl.data.scaler import DeltaScaler, preference_labels
 from momo_rl.io import atomic_directory, atomic_write_json, mark_output
 
 __all__ = ["DATASET_FILES", "DATASET_PROGRAM", "FORMAT_VERSION", "SPLITS", "DatasetError", "OfflineDataset",
@@ -46,7 +46,7 @@ OBS, ACTION, NEXT_OBS, COST, DONE, EPISODE = (
 REQUIRED_KEYS = (OBS, ACTION, NEXT_OBS, COST, DONE, EPISODE)
 _RESERVED_META = (
     "format_version", "alpha", "scaler", "held_fraction", "split_seed", "counts", "content_hash", "files",
-    "obs_dim", "action_dim",
+    "obs_dim", "action_dim", "zero_risk",
 )
 
 
@@ -246,6 +246,7 @@ def write_dataset(
     seed: int = 0,
     metadata: dict[str, Any] | None = None,
     overwrite: bool = False,
+    zero_risk: str = "lowest",
 ) -> Path:
     """Label, split and store ``transitions`` as a dataset directory at ``path``; return the path.
 
@@ -262,6 +263,9 @@ def write_dataset(
         seed: seed of the train/held split.
         metadata: JSON-serialisable facts (env, map, seeds, risk weights, ...), merged into meta.json.
         overwrite: replace an existing dataset at ``path`` (only once the new one is complete).
+        zero_risk: the label of a trajectory of zero CVaR, "lowest" (0) or "uniform" (drawn from [0, 1],
+            seeded by ``seed``; the scaler then fits the others): see
+            :func:`~momo_rl.data.scaler.preference_labels`.
     """
     scaler, metadata = _check_write_options(alpha, held_fraction, scaler, metadata)
     transitions = transitions.to("cpu")
@@ -270,9 +274,7 @@ def write_dataset(
 
     cvar = segment_cvar(transitions[COST].reshape(-1), lengths, alpha).to(torch.float32)
     held = _split_trajectories(risk_level, float(held_fraction), seed)
-    if not scaler.fitted:
-        scaler.fit(cvar[~held])
-    delta = scaler.transform(cvar).to(torch.float32)
+    delta = preference_labels(cvar, ~held, scaler, zero_risk, seed)
 
     path = Path(path)
     meta: dict[str, Any] = {
@@ -280,6 +282,7 @@ def write_dataset(
         "format_version": FORMAT_VERSION,
         "alpha": float(alpha),
         "scaler": scaler.state_dict(),
+        "zero_risk": zero_risk,
         "held_fraction": float(held_fraction),
         "split_seed": int(seed),
         "obs_dim": int(transitions[OBS].shape[-1]),

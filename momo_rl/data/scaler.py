@@ -24,9 +24,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["DeltaScaler", "SCALER_KINDS"]
+__all__ = ["DeltaScaler", "SCALER_KINDS", "ZERO_RISK", "preference_labels"]
 
 SCALER_KINDS = ("quantile", "minmax", "clipped")
+ZERO_RISK = ("lowest", "uniform")  # labels of cost-free trajectories (preference_labels)
 _STATE_VERSION = 1
 
 
@@ -166,3 +167,32 @@ class DeltaScaler:
             return f"DeltaScaler(kind={self.kind!r}, unfitted)"
         return (f"DeltaScaler(kind={self.kind!r}, range=[{self.knots_x[0].item():.4g}, "
                 f"{self.knots_x[-1].item():.4g}], knots={self.knots_x.numel()})")
+
+
+def preference_labels(cvar: Tensor, fit_on: Tensor, scaler: DeltaScaler, zero_risk: str = "lowest",
+                      seed: int = 0) -> Tensor:
+    """Δ labels [E] of trajectories with raw CVaRs ``cvar`` [E]; an unfitted ``scaler`` is fitted on the
+    rows ``fit_on`` [E] (bool: the training split).
+
+    ``zero_risk`` says what a trajectory of zero CVaR (it never incurs a cost) is labelled:
+
+    - ``"lowest"`` (default, the paper's): the scaler's label of 0, the lowest Δ. Then Δ = 0 is the point
+      mass of every cost-free trajectory; on the apartment those are 11 % of the trajectories, they keep
+      clear of every wall, and none of them crosses from one room to another.
+    - ``"uniform"``: a cost-free trajectory is what any preference would do for its task, so it reveals
+      none: its label is drawn uniformly from [0, 1] (seeded), and the scaler is fitted on the trajectories
+      with a cost, which alone span the preferences. Δ = 0 is then the least risky of those.
+    """
+    if zero_risk not in ZERO_RISK:
+        raise ValueError(f"zero_risk must be one of {ZERO_RISK}, got {zero_risk!r}")
+    cvar, fit_on = cvar.reshape(-1), fit_on.reshape(-1).bool()
+    free = cvar <= 0 if zero_risk == "uniform" else torch.zeros_like(fit_on)
+    if not scaler.fitted:
+        if not bool((fit_on & ~free).any()):
+            raise ValueError("zero_risk='uniform' needs training trajectories with a positive CVaR")
+        scaler.fit(cvar[fit_on & ~free])
+    delta = scaler.transform(cvar).to(torch.float32)
+    if bool(free.any()):
+        generator = torch.Generator().manual_seed(int(seed))
+        delta[free] = torch.rand(int(free.sum()), generator=generator)
+    return delta
