@@ -84,6 +84,7 @@ def test_generate_refuses_to_overwrite_and_bad_input_writes_nothing(tmp_path, da
         ({"map": "no_such_map"}, FileNotFoundError),
         ({"collect.risk_weights": "[0,-1]"}, ValueError),
         ({"collect.n_agnets": 3}, ConfigError),
+        ({"zero_risk": "sometimes"}, ValueError),
     ):
         out = tmp_path / "bad"
         with pytest.raises(error):
