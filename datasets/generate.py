@@ -34,7 +34,7 @@ from momo_rl.cli_errors import run_cli
 from momo_rl.config import parse_config, split_argv, to_dict
 from momo_rl.data import shards
 from momo_rl.data.dataset import DATASET_FILES, DATASET_PROGRAM, load_dataset, write_dataset
-from momo_rl.data.scaler import ZERO_RISK, DeltaScaler
+from momo_rl.data.scaler import DeltaScaler, check_zero_risk
 from momo_rl.envs import ENV_IDS, EnvSpec, spec_for_map
 from momo_rl.io import ExistsError, check_output_path, check_overwrite, hold_lock, remove_stale_partials
 from momo_rl.runs import describe_machine
@@ -68,8 +68,7 @@ class GenerateConfig:
             raise ValueError(f"held_fraction must lie in (0, 1), got {self.held_fraction}")
         if self.workers < 1:
             raise ValueError(f"workers must be >= 1, got {self.workers}")
-        if self.zero_risk not in ZERO_RISK:
-            raise ValueError(f"zero_risk must be one of {', '.join(ZERO_RISK)}, got {self.zero_risk!r}")
+        check_zero_risk(self.zero_risk)
         self.collect.validate()
         if self.shard:
             shards.parse_shard(self.shard)

@@ -24,7 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
-__all__ = ["DeltaScaler", "SCALER_KINDS", "ZERO_RISK", "preference_labels"]
+__all__ = ["DeltaScaler", "SCALER_KINDS", "ZERO_RISK", "check_zero_risk", "preference_labels"]
 
 SCALER_KINDS = ("quantile", "minmax", "clipped")
 ZERO_RISK = ("lowest", "uniform")  # labels of cost-free trajectories (preference_labels)
@@ -169,6 +169,12 @@ class DeltaScaler:
                 f"{self.knots_x[-1].item():.4g}], knots={self.knots_x.numel()})")
 
 
+def check_zero_risk(zero_risk: str) -> None:
+    """Refuse a ``zero_risk`` :func:`preference_labels` does not know (callers check before collecting)."""
+    if zero_risk not in ZERO_RISK:
+        raise ValueError(f"zero_risk must be one of {', '.join(ZERO_RISK)}, got {zero_risk!r}")
+
+
 def preference_labels(cvar: Tensor, fit_on: Tensor, scaler: DeltaScaler, zero_risk: str = "lowest",
                       seed: int = 0) -> Tensor:
     """Δ labels [E] of trajectories with raw CVaRs ``cvar`` [E]; an unfitted ``scaler`` is fitted on the
@@ -183,8 +189,7 @@ def preference_labels(cvar: Tensor, fit_on: Tensor, scaler: DeltaScaler, zero_ri
       none: its label is drawn uniformly from [0, 1] (seeded), and the scaler is fitted on the trajectories
       with a cost, which alone span the preferences. Δ = 0 is then the least risky of those.
     """
-    if zero_risk not in ZERO_RISK:
-        raise ValueError(f"zero_risk must be one of {ZERO_RISK}, got {zero_risk!r}")
+    check_zero_risk(zero_risk)
     cvar, fit_on = cvar.reshape(-1), fit_on.reshape(-1).bool()
     free = cvar <= 0 if zero_risk == "uniform" else torch.zeros_like(fit_on)
     if not scaler.fitted:

@@ -237,8 +237,9 @@ class EvaluateConfig:
         if self.graph_edge_cost not in GRAPH_EDGE_COSTS:
             raise EvaluationError(f"--graph-edge-cost must be one of {', '.join(GRAPH_EDGE_COSTS)}, "
                                   f"got {self.graph_edge_cost!r}")
-        if self.graph_flags() and self.planner == "gauss_markov":
-            raise EvaluationError(f"{', '.join(self.graph_flags())} applies to --planner support_graph only")
+        graph_flags = self.graph_flags()
+        if graph_flags and self.planner == "gauss_markov":
+            raise EvaluationError(f"{', '.join(graph_flags)} applies to --planner support_graph only")
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():
