@@ -38,6 +38,7 @@ from typing import Any
 
 from momo_rl.config import flag_parser, list_flags, parse_command_line
 from momo_rl.evaluation.behaviour import behaviour_from_metrics, behaviour_markdown
+from momo_rl.evaluation.config import map_evaluate_config
 from momo_rl.evaluation.report import ReportError, read_json
 
 REPO = Path(__file__).resolve().parents[1]
@@ -65,9 +66,11 @@ class BehaviourConfig:
     queries: int = 100
     bootstrap: int = 1000
     planner: str | None = None  # evaluate's --planner (None: its default, the support graph on Point maps)
-    graph_contrast: float = 0.0  # evaluate's --graph-contrast (the support graph's GraphConfig.contrast)
-    graph_excess_power: float = 1.0  # evaluate's --graph-excess-power (GraphConfig.excess_power)
-    graph_edge_cost: str = "energy"  # evaluate's --graph-edge-cost (GraphConfig.edge_cost)
+    # evaluate's --graph-contrast, --graph-excess-power, --graph-edge-cost (GraphConfig's fields); None: the
+    # map's configs/evaluate/<map>.yaml when it has one, else evaluate's defaults (0, 1, energy)
+    graph_contrast: float | None = None
+    graph_excess_power: float | None = None
+    graph_edge_cost: str | None = None
     collect_only: bool = False  # only rebuild the JSON from finished runs
 
     def validate(self) -> None:
@@ -114,14 +117,16 @@ def evaluate_argv(
         str(out),
         "--overwrite",
     ]
+    map_config = map_evaluate_config(map_name)
+    if map_config is not None:  # before the flags below, which win over it
+        argv += ["--config", str(map_config)]
     if cfg.planner:
         argv += ["--planner", cfg.planner]
-    if cfg.graph_contrast:
-        argv += ["--graph-contrast", str(cfg.graph_contrast)]
-    if cfg.graph_excess_power != 1.0:
-        argv += ["--graph-excess-power", str(cfg.graph_excess_power)]
-    if cfg.graph_edge_cost != "energy":
-        argv += ["--graph-edge-cost", cfg.graph_edge_cost]
+    graph = {"--graph-contrast": cfg.graph_contrast, "--graph-excess-power": cfg.graph_excess_power,
+             "--graph-edge-cost": cfg.graph_edge_cost}
+    for flag, value in graph.items():
+        if value is not None:
+            argv += [flag, str(value)]
     named = [f"{m}={p}" for m, paths in found.items() if m != "ivi" for p in paths]
     if named:
         argv += ["--checkpoints", *named]
@@ -221,9 +226,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--queries", type=int, help="default 100")
     p.add_argument("--bootstrap", type=int, help="default 1000")
     p.add_argument("--planner", help="evaluate's --planner (default: evaluate's own, per map)")
-    p.add_argument("--graph-contrast", type=float, help="evaluate's --graph-contrast (default 0)")
-    p.add_argument("--graph-excess-power", type=float, help="evaluate's --graph-excess-power (default 1)")
-    p.add_argument("--graph-edge-cost", help="evaluate's --graph-edge-cost (default energy)")
+    p.add_argument("--graph-contrast", type=float,
+                   help="evaluate's --graph-contrast (default: configs/evaluate/<map>.yaml, else 0)")
+    p.add_argument("--graph-excess-power", type=float,
+                   help="evaluate's --graph-excess-power (default: configs/evaluate/<map>.yaml, else 1)")
+    p.add_argument("--graph-edge-cost",
+                   help="evaluate's --graph-edge-cost (default: configs/evaluate/<map>.yaml, else energy)")
     p.add_argument("--collect-only", action="store_true", help="only rebuild the JSON from finished runs")
     return p
 

@@ -57,6 +57,7 @@ from momo_rl.config import (
     parse_command_line,
     to_dict,
 )
+from momo_rl.evaluation.config import map_evaluate_config
 from momo_rl.evaluation.report import (
     load_closed_loop_table,
     load_summary,
@@ -267,7 +268,7 @@ class Pipeline:
         run_dir = self.runs / map_name / f"{method}-s{seed}"
         files = [CONFIG_DIR / "repr" / f"{map_name}.yaml", *map(Path, self.cfg.repr_config)]
         overrides = [f"model.kind={method}", f"seed={seed}", f"dataset={dataset}", f"out_dir={run_dir}",
-                     *self.cfg.set]
+                     *baseline_overrides(train_repr.Config, files, method), *self.cfg.set]
         if not self.cfg.progress:
             overrides.append("progress=false")
         cfg = load_config(train_repr.Config, files, overrides)
@@ -311,7 +312,8 @@ class Pipeline:
         for r in runs[REFERENCE]:
             argv += ["--ivi", _rel(r)]
         argv += ["--dataset", str(dataset), "--delta", self.cfg.delta, "--queries", str(self.cfg.queries),
-                 "--seed", str(self.cfg.eval_seed), *shlex.split(self.cfg.eval_args), "--out", str(out)]
+                 "--seed", str(self.cfg.eval_seed), *map_config_flag(map_name),
+                 *shlex.split(self.cfg.eval_args), "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(latest_checkpoint(r)) for d in runs.values()
                                                           for r in d if r.exists()),
                   "code": git_commit()}  # a new commit re-evaluates (committed code is what results cite)
@@ -351,13 +353,28 @@ class Pipeline:
         argv = [sys.executable, "-m", "momo_rl.evaluation.cli", "--checkpoints",
                 *[f"momo={_rel(r)}" for r in momo], "--dataset", str(dataset), "--delta", self.cfg.delta,
                 "--queries", str(self.cfg.queries), "--seed", str(self.cfg.eval_seed),
-                *shlex.split(self.cfg.eval_args), "--closed-loop", "--tracker", str(tracker),
+                *map_config_flag(map_name), *shlex.split(self.cfg.eval_args), "--closed-loop", "--tracker",
+                str(tracker),
                 "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
                                                           for r in momo),
                   "tracker": str(tracker), "code": git_commit()}
         return self.evaluate_once(argv, inputs, out, self.runs / map_name / "eval_closed_loop.json",
                                   f"{map_name}/evaluate_closed_loop")
+
+
+def baseline_overrides(schema: type, files: Sequence[Path], method: str) -> list[str]:
+    """``loss.preference_weight=0`` for a method other than MoMo when the map's recipe sets the term: it
+    contrasts the preferences of a Δ-conditioned encoder, which the baselines do not have (train_repr refuses
+    it for them). Written into the printed command line, so nothing is changed out of sight."""
+    recipe = load_config(schema, files, ["model.kind=momo"])
+    return ["loss.preference_weight=0"] if method != "momo" and recipe.loss.preference_weight else []
+
+
+def map_config_flag(map_name: str) -> list[str]:
+    """``--config configs/evaluate/<map>.yaml`` when the map has evaluate settings (its graph cost)."""
+    path = map_evaluate_config(map_name)
+    return ["--config", _rel(path)] if path is not None else []
 
 
 def machine() -> dict[str, Any]:

@@ -238,3 +238,30 @@ def test_reproduce_from_checkpoints_runs_only_the_closed_loop(tmp_path, monkeypa
     assert len(lines) == 2 and "datasets/generate.py" in lines[0]  # data, then one closed-loop evaluation
     assert "--checkpoints momo=shipped/contour/momo.pt" in lines[1] and "--closed-loop" in lines[1]
     assert "--tracker shipped/contour/tracker.pt" in lines[1] and "train_repr" not in "\n".join(lines)
+
+
+def test_reproduce_passes_the_maps_evaluate_config_and_spares_the_baselines_the_preference_term(
+        tmp_path, monkeypatch, capsys) -> None:
+    """The apartment's recipe trains MoMo with the preference term and evaluates with its graph cost: the
+    dry run's commands say so, the baselines get ``loss.preference_weight=0`` in their own command line, and
+    a map without settings (contour) gets no ``--config``."""
+    script = load_reproduce_script()
+    monkeypatch.chdir(tmp_path)
+    assert script.main(["--maps", "apartment,contour", "--methods", "momo,ivi_sa", "--dry-run",
+                        "--closed-loop"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+
+    def key(line: str) -> str:  # method@recipe
+        recipe = line.split("configs/repr/")[1].split()[0]
+        return line.split("model.kind=")[1].split()[0] + "@" + recipe
+
+    train = {key(line): line for line in lines if "train_repr.py" in line}
+    assert "loss.preference_weight=0" not in train["momo@apartment.yaml"]
+    assert train["ivi_sa@apartment.yaml"].endswith("loss.preference_weight=0")
+    assert train["ivi@apartment.yaml"].endswith("loss.preference_weight=0")
+    assert "preference_weight" not in train["ivi_sa@contour.yaml"]  # contour's recipe has no term
+    evaluations = [line for line in lines if "momo_rl.evaluation.cli" in line]
+    assert len(evaluations) == 4  # open and closed loop, two maps
+    for line in evaluations:
+        assert ("configs/evaluate/apartment.yaml" in line) == ("data/apartment" in line)
+        assert line.split().count("--config") == ("data/apartment" in line)

@@ -102,3 +102,43 @@ def test_a_bad_key_exits_with_status_2_and_one_line(script: str) -> None:
     assert done.returncode == 2, done.stderr
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "no_such_key" in lines[0] and "error" in lines[0]
+
+
+def test_behaviour_report_evaluates_a_map_with_its_evaluate_config_and_lets_flags_win(tmp_path) -> None:
+    """``configs/evaluate/<map>.yaml`` goes to evaluate as ``--config`` (apartment), none for a map without
+    one, and a graph flag given to the script is passed after it, so it wins; one not given is not passed."""
+    script = load_script("scripts/behaviour_report.py")
+    found = {"momo": [tmp_path / "m.pt"]}
+    apartment = script.evaluate_argv("apartment", found, tmp_path / "out", script.parse_args([]))
+    assert apartment[apartment.index("--config") + 1].endswith("configs/evaluate/apartment.yaml")
+    assert "--graph-contrast" not in apartment and "--graph-excess-power" not in apartment
+    contour = script.evaluate_argv("contour", found, tmp_path / "out", script.parse_args([]))
+    assert "--config" not in contour
+    forced = script.evaluate_argv("apartment", found, tmp_path / "out",
+                                  script.parse_args(["--graph-contrast", "0", "--graph-excess-power", "1"]))
+    assert forced.index("--graph-contrast") > forced.index("--config")
+    assert forced[forced.index("--graph-contrast") + 1] == "0.0"
+
+
+def test_every_map_evaluate_config_is_a_valid_evaluate_config() -> None:
+    """Each ``configs/evaluate/*.yaml`` loads into ``EvaluateConfig`` (no unknown key) and passes its
+    checks."""
+    from momo_rl.config import CONFIG_DIR, load_config
+    from momo_rl.evaluation.config import EvaluateConfig, map_evaluate_config
+
+    files = sorted((CONFIG_DIR / "evaluate").glob("*.yaml"))
+    assert files and map_evaluate_config("apartment") in files and map_evaluate_config("moon") is None
+    for path in files:
+        cfg = load_config(EvaluateConfig, [path], ["dataset=d", "out=o", "checkpoint=[c]"])
+        cfg.validate()
+        assert cfg != EvaluateConfig(dataset="d", out="o", checkpoint=["c"])  # it sets something
+
+
+def test_the_gpu_recipe_keeps_the_papers_loss_over_a_map_recipe_with_the_preference_term() -> None:
+    from momo_rl.config import CONFIG_DIR, load_config
+
+    config = load_script("train_repr.py").Config
+    assert load_config(config, [CONFIG_DIR / "repr" / "apartment.yaml"], []).loss.preference_weight == 1.0
+    recipes = [CONFIG_DIR / "repr" / "apartment.yaml", CONFIG_DIR / "repr" / "gpu.yaml"]
+    stacked = load_config(config, recipes, [])
+    assert stacked.loss.preference_weight == 0.0 and stacked.steps == 500_000

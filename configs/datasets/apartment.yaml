@@ -7,6 +7,7 @@ seed: 0
 workers: 2                 # processes (the data do not depend on it)
 alpha: 0.9
 scaler: quantile
+zero_risk: uniform         # cost-free trajectories get a seeded uniform label, not all Δ = 0 (docs/experiments.md)
 held_fraction: 0.1
 collect:
   risk_weights: [0.0, 2.0, 10.0]

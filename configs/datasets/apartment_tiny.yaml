@@ -4,6 +4,7 @@ out: data/apartment_tiny
 seed: 0
 alpha: 0.9
 scaler: quantile
+zero_risk: uniform         # as the full recipe (apartment.yaml)
 held_fraction: 0.1
 collect:
   risk_weights: [0.0, 2.0, 10.0]

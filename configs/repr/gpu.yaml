@@ -6,3 +6,6 @@ device: cuda
 threads: 0
 checkpoint_every: 25000
 log_every: 1000
+# The paper's loss: no preference-contrastive term, even where a map's CPU recipe adds one (apartment).
+loss:
+  preference_weight: 0.0

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from momo_rl.config import ConfigError
+from momo_rl.config import CONFIG_DIR, ConfigError
 from momo_rl.preference import check_delta
 
 # GraphConfig.edge_cost's choices (momo_rl.planning.support_graph.EDGE_COSTS, which imports torch; a test
@@ -68,6 +68,14 @@ def check_decoding(decode: str, knn: int, viterbi_weight: float, planner: str | 
 def uses_chain_decoding(decode: str, knn: int, viterbi_weight: float, max_support: int | None) -> bool:
     """Whether a decoding flag departs from its default: those flags tune the latent chain's decoding."""
     return decode != "exact" or knn != 1 or viterbi_weight != 0.0 or max_support is not None
+
+
+def map_evaluate_config(map_name: str) -> Path | None:
+    """``configs/evaluate/<map>.yaml``, a map's evaluate settings (``--config`` it; its support-graph cost,
+    say), or None when the map has none. The scripts that evaluate a map pass it; evaluate alone does not
+    read it, so a command line shows every file its numbers depend on."""
+    path = CONFIG_DIR / "evaluate" / f"{map_name}.yaml"
+    return path if path.is_file() else None
 
 
 def resolve_planner(cfg: EvaluateConfig, point_map: bool) -> str:
