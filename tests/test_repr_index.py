@@ -1,6 +1,8 @@
 """The representation sees only its config's ``repr_index`` (the env spec's: the Drone's 6 of 18 dims);
 callers pass full observations. Point models (every dim) are unchanged: the shipped checkpoints give the
-plans they gave before the index existed (tests/data/point_reference_plans.npz, made by that code)."""
+plans they gave before the index existed (tests/data/point_reference_plans.npz, made by that code; the
+apartment's entries were remade when its recipe changed and a new checkpoint was shipped, so they pin that
+checkpoint's plans against later code)."""
 
 import importlib.util
 import sys
