@@ -13,7 +13,8 @@ Steps, each by the project's own entry point (the same code as the command lines
    ``runs/demo/repr/momo``;
 3. tracker: ``train_tracker.py`` (goal-conditioned SAC, ``configs/tracker/point.yaml`` + overrides) into
    ``runs/demo/tracker``;
-4. ``evaluate --closed-loop`` (MoMo planned over the support graph, evaluate's default on Point maps) into
+4. ``evaluate --closed-loop`` (MoMo planned over the support graph, evaluate's default on Point maps, with
+   the map's ``configs/evaluate/four_obstacles.yaml``) into
    ``runs/demo/eval``: ``metrics.json``, ``plans.npz``, the PNG plots; then ``runs/demo/summary.json``.
 
 Pretrained checkpoints live in ``checkpoints/point/four_obstacles/``: ``momo.pt`` (a train_repr
@@ -234,10 +235,14 @@ def pretrained_tracker(pretrained: Path) -> tuple[Path | None, str]:
 def run_evaluation(out: Path, dataset: Path, momo: Path, tracker: Path | None, recipe: DemoRecipe,
                    threads: int | None) -> dict[str, Any]:
     from momo_rl.evaluation import cli
+    from momo_rl.evaluation.config import map_evaluate_config
 
     argv = ["--checkpoints", f"momo={momo}", "--dataset", str(dataset), "--delta", recipe.deltas,
             "--queries", str(recipe.queries), "--seed", "0", "--bootstrap", str(recipe.bootstrap),
             "--plot-queries", str(recipe.plot_queries), "--out", str(out)]
+    map_config = map_evaluate_config(MAP)  # the map's evaluate settings (its support-graph edge cost)
+    if map_config is not None:
+        argv += ["--config", str(map_config)]
     if threads:
         argv += ["--threads", str(threads)]
     if tracker is not None:
