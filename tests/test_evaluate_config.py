@@ -195,6 +195,19 @@ def test_graph_excess_power_and_edge_cost_are_checked_and_belong_to_the_support_
     cfg.validate()
     assert cfg.graph_flags() == ["--graph-excess-power", "--graph-edge-cost"]
     GraphConfig(**cfg.graph_options()).validate()  # every option is a GraphConfig field
-    with pytest.raises(EvaluationError, match="--graph-excess-power, --graph-edge-cost applies to the"):
+    named = r"--graph-excess-power, --graph-edge-cost \(a flag or a --config key\) applies to the"
+    with pytest.raises(EvaluationError, match=named):
         resolve_planner(cfg, point_map=False)
     assert EvaluateConfig(dataset="d", out="o", checkpoint=["c"]).graph_flags() == []
+
+
+def test_a_map_config_with_graph_settings_is_refused_off_the_support_graph_naming_the_file_kind() -> None:
+    """``configs/evaluate/apartment.yaml`` sets support-graph keys; with ``--planner gauss_markov`` the error
+    says they may come from a ``--config`` file, since the user typed no graph flag."""
+    from momo_rl.config import load_config
+    from momo_rl.evaluation.config import map_evaluate_config
+
+    path = map_evaluate_config("apartment")
+    keys = ["dataset=d", "out=o", "checkpoint=[c]", "planner=gauss_markov"]
+    with pytest.raises(EvaluationError, match=r"--graph-contrast.*--config key"):
+        load_config(EvaluateConfig, [path], keys).validate()

@@ -87,8 +87,8 @@ def resolve_planner(cfg: EvaluateConfig, point_map: bool) -> str:
         planner = POINT_DEFAULT_PLANNER if point_map and not chain else "gauss_markov"
     flags = cfg.graph_flags()
     if flags and planner != "support_graph":
-        raise EvaluationError(f"{', '.join(flags)} applies to the support graph, and this run plans by the "
-                              "latent chain: add --planner support_graph")
+        raise EvaluationError(f"{', '.join(flags)} (a flag or a --config key) applies to the support graph, "
+                              "and this run plans by the latent chain: add --planner support_graph")
     return planner
 
 
@@ -247,7 +247,8 @@ class EvaluateConfig:
                                   f"got {self.graph_edge_cost!r}")
         graph_flags = self.graph_flags()
         if graph_flags and self.planner == "gauss_markov":
-            raise EvaluationError(f"{', '.join(graph_flags)} applies to --planner support_graph only")
+            raise EvaluationError(f"{', '.join(graph_flags)} applies to --planner support_graph only "
+                                  "(as a flag or a --config key, e.g. of configs/evaluate/<map>.yaml)")
         if self.plot_queries < 0:
             raise EvaluationError(f"--plot-queries must be >= 0, got {self.plot_queries}")
         if self.map is not None and not Path(self.map).suffix and Path(self.map).is_dir():
