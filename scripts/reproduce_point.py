@@ -353,9 +353,8 @@ class Pipeline:
         argv = [sys.executable, "-m", "momo_rl.evaluation.cli", "--checkpoints",
                 *[f"momo={_rel(r)}" for r in momo], "--dataset", str(dataset), "--delta", self.cfg.delta,
                 "--queries", str(self.cfg.queries), "--seed", str(self.cfg.eval_seed),
-                *map_config_flag(map_name), *shlex.split(self.cfg.eval_args), "--closed-loop", "--tracker",
-                str(tracker),
-                "--out", str(out)]
+                *map_config_flag(map_name), *shlex.split(self.cfg.eval_args), "--closed-loop",
+                "--tracker", str(tracker), "--out", str(out)]
         inputs = {"argv": argv[1:], "checkpoints": sorted(str(r if r.is_file() else latest_checkpoint(r))
                                                           for r in momo),
                   "tracker": str(tracker), "code": git_commit()}
@@ -367,7 +366,8 @@ def baseline_overrides(schema: type, files: Sequence[Path], method: str) -> list
     """``loss.preference_weight=0`` for a method other than MoMo when the map's recipe sets the term: it
     contrasts the preferences of a Δ-conditioned encoder, which the baselines do not have (train_repr refuses
     it for them). Written into the printed command line, so nothing is changed out of sight."""
-    recipe = load_config(schema, files, ["model.kind=momo"])
+    recipe = load_config(schema, files, ["model.kind=momo"])  # as MoMo: load_config validates, and refuses
+    # the term for any other kind
     return ["loss.preference_weight=0"] if method != "momo" and recipe.loss.preference_weight else []
 
 
