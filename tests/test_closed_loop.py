@@ -260,3 +260,38 @@ def test_fixed_plan_control_fails_a_layer_that_reads_the_preference(room, tmp_pa
     agnostic = runner.summary(runner.execute(tracker, GridDetour(room_map), q.start, through, q.goal), 1)
     assert abs(fixed_plan_rho(reading, deltas)) > 0.3
     assert fixed_plan_rho(agnostic, deltas) == 0.0
+
+
+def test_route_queries_report_steps_falling_with_delta_and_a_flat_fixed_plan(room, tmp_path):
+    """Route queries are flown with their own steps trend: a wide detour at Δ = 0, a closer one at 0.5 and
+    the short hug at 1 must take fewer steps as Δ rises, while each query's Δ = 0.5 plan flown at every Δ
+    (the fixed-plan control) takes the same steps every time."""
+    from momo_rl.evaluation.closed_loop import ClosedLoopConfig, evaluate
+    from momo_rl.evaluation.routes import RouteFamily, RouteQueries
+
+    room_map = load_map(room.map)
+    deltas = [0.0, 0.5, 1.0]
+    wide = [(-1.5, 2.25), (0.0, 2.5), (1.5, 2.25)]
+    family = RouteFamily("over_the_block", (-2.5, -0.25, -2.0, 0.25), (2.0, -0.25, 2.5, 0.25), 1,
+                         risky=np.array([[[0.0, 0.5], [0.0, 1.1]]]),
+                         safe=np.array([[[0.0, 1.2], [0.0, 2.9]]]))
+    routes = RouteQueries([family], np.array([START] * 2), np.array([GOAL] * 2), np.array([0, 0]))
+    route_plans = np.array([[wide, CLEAR, HUG]] * 2, dtype=np.float32)  # two queries: steps are ranked
+    route_plans = np.concatenate([route_plans, np.zeros_like(route_plans)], -1)  # [R=2, K=3, n=3, 4]
+    clear = np.array([[CLEAR] * 3], dtype=np.float32)
+    plans4 = np.concatenate([clear, np.zeros_like(clear)], -1)
+    results = {"momo": [SimpleNamespace(plans=plans4, route_plans=route_plans)]}
+    cfg = ClosedLoopConfig(layers=("none",), bootstrap=20, rollout=RolloutConfig(max_steps=600))
+    report = evaluate(_context(room_map, results, deltas, tmp_path, routes=routes), cfg)
+    row = report["methods"]["momo"]["pd"]["none"]
+    assert row["routes"]["route_by_query"] == {"0": ["safe"] * 2, "1": ["risky"] * 2}
+    loop = row["routes"]["closed_loop"]
+    steps = list(loop["steps_by_delta"].values())
+    assert steps[0] > steps[1] > steps[2] and loop["spearman_delta_steps"] == pytest.approx(-1.0)
+    assert loop["control_fixed_plan_steps_rho"] == 0.0 and loop["control_fixed_plan_rho"] == 0.0
+    assert report["table"]["momo"]["pd"]["none"]["route_spearman_delta_steps"] == pytest.approx(-1.0)
+    from momo_rl.evaluation.behaviour import closed_loop_entry
+
+    entry = closed_loop_entry(report, "momo")["pd"]["none"]  # the behaviour table's row
+    assert entry["route_spearman_delta_steps"] == pytest.approx(-1.0)
+    assert entry["route_control_fixed_plan_steps_rho"] == 0.0 and entry["executed_route_change_frac"] == 1.0

@@ -8,7 +8,8 @@
               "risky_route_frac": {"0": .., "1": ..}, "route_path_cvar_by_delta", "route_path_delta_c",
               "seeds": [..],
               "closed_loop": {tracker: {layer: {"spearman_delta_cvar", "min_success",
-              "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c"}}}}}
+              "spearman_delta_steps", "control_fixed_plan_rho", "control_ivi_delta_c",
+              "executed_*_route_frac", "route_spearman_delta_steps", ...}}}}}
 
 (``path_cvar_rho`` / ``path_delta_c``: of the seed-averaged path-CVaR curve; ``seeds``: each seed's own;
 ``route_path_*``: the path CVaR of the route plans, where a route choice exists, averaged over seeds;
@@ -53,7 +54,22 @@ def closed_loop_entry(closed: Mapping[str, Any] | None, method: str) -> dict[str
                 if "risky_route_frac" in routes:  # evaluations before it was stored lack it
                     out[tracker][layer]["executed_risky_route_frac"] = routes["risky_route_frac"]
                     out[tracker][layer]["executed_route_change_frac"] = routes["route_change_frac"]
+                out[tracker][layer].update(route_closed_loop_entry(routes.get("closed_loop")))
     return out
+
+
+def route_closed_loop_entry(route_loop: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The route queries' steps trend and its fixed-plan control, as ``route_*`` keys of a closed-loop row
+    (empty for evaluations made before the route rollouts' steps were stored)."""
+    if not route_loop:
+        return {}
+    return {
+        "route_spearman_delta_steps": route_loop["spearman_delta_steps"],
+        "route_spearman_delta_cvar": route_loop["spearman_delta_cvar"],
+        "route_min_success": route_loop["min_success"],
+        "route_steps_by_delta": route_loop["steps_by_delta"],
+        "route_control_fixed_plan_steps_rho": route_loop["control_fixed_plan_steps_rho"],
+    }
 
 
 def collision_fractions(m: Mapping[str, Any]) -> dict[str, Any]:
@@ -176,8 +192,8 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
     lines += [
         "",
         "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
-        "fixed-plan ρ | IvI ΔC |",
-        "|---|---|---|---|---:|---:|---:|---:|---:|",
+        "route queries: Spearman(Δ, steps) · fixed plan | fixed-plan ρ | IvI ΔC |",
+        "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for map_name, methods in table.items():
         for name, e in methods.items():
@@ -186,6 +202,8 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
                     lines.append(
                         f"| {map_name} | {name} | {tracker} | {layer} | {_f(r['spearman_delta_cvar'])} | "
                         f"{_f(r['min_success'])} | {_f(r['spearman_delta_steps'])} | "
+                        f"{_f(r.get('route_spearman_delta_steps'))} · "
+                        f"{_f(r.get('route_control_fixed_plan_steps_rho'))} | "
                         f"{_f(r['control_fixed_plan_rho'])} | {_f(r['control_ivi_delta_c'])} |"
                     )
     return "\n".join(lines) + "\n"

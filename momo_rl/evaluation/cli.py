@@ -469,8 +469,11 @@ def print_closed_loop(report: dict[str, Any]) -> None:
                 print(f"closed loop {method} / {tracker} / layer {layer}: "
                       f"spearman(Δ, CVaR)={fmt(row['spearman_delta_cvar'])} "
                       f"min_success={fmt(row['min_success'])} "
-                      f"spearman(Δ, steps)={fmt(row['spearman_delta_steps'])} | controls: fixed plan "
-                      f"ρ={fmt(row['control_fixed_plan_rho'])}, IvI ΔC={fmt(row['control_ivi_delta_c'])}")
+                      f"spearman(Δ, steps)={fmt(row['spearman_delta_steps'])} "
+                      f"(route queries {fmt(row.get('route_spearman_delta_steps'))}) | controls: fixed plan "
+                      f"ρ={fmt(row['control_fixed_plan_rho'])} "
+                      f"(route steps {fmt(row.get('route_control_fixed_plan_steps_rho'))}), "
+                      f"IvI ΔC={fmt(row['control_ivi_delta_c'])}")
     diag = report.get("diagnostics", {}).get("delta_matched_repair_as_layer")
     if diag:
         print(f"diagnostic: Δ-matched repair as a layer, fixed-plan ρ={fmt(diag['control_fixed_plan_rho'])} "

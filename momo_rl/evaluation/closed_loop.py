@@ -15,7 +15,10 @@ result, two controls that a layer adding a preference of its own would fail:
 The Δ-matched passage repair that earlier versions applied before execution reads each passage's Δ label;
 it is kept only as the "retrieval" method (planned in the open loop) and, as a diagnostic, run once as if
 it were a layer: its fixed-plan control shows what reading Δ in the layer does (``diagnostics``).
-Route queries (``momo_rl.evaluation.routes``) are executed too and their executed routes classified.
+Route queries (``momo_rl.evaluation.routes``) are executed too and their executed routes classified. Every
+route query has a shorter risky route, so steps to goal falling with Δ is asked of them
+(``routes.closed_loop``, with the fixed-plan control for steps and for CVaR); over the evaluation queries,
+most of which have one route only, a steps trend can rest on a few queries.
 """
 
 from __future__ import annotations
@@ -125,10 +128,12 @@ def summarize_closed_loop(
     return out
 
 
-def fixed_plan_rho(summary: dict[str, Any], deltas: Sequence[float], tolerance: float = 1e-9) -> float:
-    """Spearman(Δ, mean realised CVaR) of a control run; 0 when the curve is the same at every Δ (within
-    ``tolerance``: identical plans give identical rollouts, and a constant has no trend)."""
-    curve = np.array([v["mean"] for v in summary["realized_cvar"]["by_delta"].values()])
+def fixed_plan_rho(summary: dict[str, Any], deltas: Sequence[float], tolerance: float = 1e-9,
+                   metric: str = "realized_cvar") -> float:
+    """Spearman(Δ, mean ``metric``) of a control run (realised CVaR unless told); 0 when the curve is the
+    same at every Δ (within ``tolerance``: identical plans give identical rollouts, and a constant has no
+    trend)."""
+    curve = np.array([v["mean"] for v in summary[metric]["by_delta"].values()])
     if np.ptp(curve) <= tolerance:
         return 0.0
     return float(rank_correlation(np.asarray(deltas), curve))
@@ -141,9 +146,16 @@ def fixed_plans(plans: np.ndarray, deltas: Sequence[float], control_delta: float
 
 
 def headline_table(methods: dict[str, Any]) -> dict[str, Any]:
-    """{method: {tracker: {layer: row}}} -> the same nesting with only the HEADLINE numbers of each row."""
-    return {m: {t: {lname: {k: row.get(k) for k in HEADLINE} for lname, row in per_layer.items()}
-                for t, per_layer in per.items()} for m, per in methods.items()}
+    """{method: {tracker: {layer: row}}} -> the same nesting with only the HEADLINE numbers of each row,
+    and the route queries' steps trend with its fixed-plan control where route queries were run."""
+    def headline(row: dict[str, Any]) -> dict[str, Any]:
+        route_loop = (row.get("routes") or {}).get("closed_loop") or {}
+        return {**{k: row.get(k) for k in HEADLINE},
+                "route_spearman_delta_steps": route_loop.get("spearman_delta_steps"),
+                "route_control_fixed_plan_steps_rho": route_loop.get("control_fixed_plan_steps_rho")}
+
+    return {m: {t: {lname: headline(row) for lname, row in per_layer.items()} for t, per_layer in per.items()}
+            for m, per in methods.items()}
 
 
 def with_controls(main: dict[str, Any], fixed: dict[str, Any], deltas: Sequence[float],
@@ -207,7 +219,27 @@ class _Runner:
             labels[routes.family == i] = classify(pos[rows], fam, valid[rows]).reshape(-1, k)
         out = route_summary(labels.astype(str), self.deltas)
         out["success"] = float(r.success.float().mean())
+        fixed = self.execute(tracker, layer, start, self.fixed_plans(route_plans), goal)
+        out["closed_loop"] = self.route_closed_loop(r, fixed)
         return out
+
+    def route_closed_loop(self, run: Rollouts, fixed: Rollouts) -> dict[str, Any]:
+        """Steps and realised CVaR of the route queries' rollouts (every one has a shorter risky route, so
+        this is where "fewer steps as Δ rises" can be asked), with their fixed-plan controls."""
+        n = len(self.setup.routes)
+        main, control = self.summary(run, n), self.summary(fixed, n)
+        steps = "steps_to_goal_reached" if "steps_to_goal_reached" in main else "steps_to_goal"
+        fixed_steps = "steps_to_goal_reached" if "steps_to_goal_reached" in control else "steps_to_goal"
+        return {
+            "queries": n, "reached_all_queries": main["reached_all_queries"],
+            "min_success": main["min_success"],
+            "spearman_delta_steps": main["spearman_delta_steps"],
+            "spearman_delta_cvar": main["spearman_delta_cvar"],
+            "steps_by_delta": {d: v["mean"] for d, v in main[steps]["by_delta"].items()},
+            "realized_cvar_by_delta": {d: v["mean"] for d, v in main["realized_cvar"]["by_delta"].items()},
+            "control_fixed_plan_steps_rho": fixed_plan_rho(control, self.deltas, metric=fixed_steps),
+            "control_fixed_plan_rho": fixed_plan_rho(control, self.deltas),
+        }
 
 
 def tracker_paths(items: Sequence[str], taken: Sequence[str]) -> dict[str, str]:
