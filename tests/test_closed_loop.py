@@ -294,4 +294,5 @@ def test_route_queries_report_steps_falling_with_delta_and_a_flat_fixed_plan(roo
 
     entry = closed_loop_entry(report, "momo")["pd"]["none"]  # the behaviour table's row
     assert entry["route_spearman_delta_steps"] == pytest.approx(-1.0)
+    assert entry["route_steps_change_frac"] == pytest.approx(steps[-1] / steps[0] - 1)  # < 0: above
     assert entry["route_control_fixed_plan_steps_rho"] == 0.0 and entry["executed_route_change_frac"] == 1.0

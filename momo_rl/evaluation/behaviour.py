@@ -63,7 +63,12 @@ def route_closed_loop_entry(route_loop: Mapping[str, Any] | None) -> dict[str, A
     (empty for evaluations made before the route rollouts' steps were stored)."""
     if not route_loop:
         return {}
+    steps = {float(d): v for d, v in route_loop["steps_by_delta"].items()}
+    first, last = steps[min(steps)], steps[max(steps)]
     return {
+        # Spearman ranks the whole curve (a route that flips back at mid Δ weakens it); the change from
+        # the lowest to the highest Δ says how much shorter the risky end's rollouts are
+        "route_steps_change_frac": (last - first) / first if first > 0 else None,
         "route_spearman_delta_steps": route_loop["spearman_delta_steps"],
         "route_spearman_delta_cvar": route_loop["spearman_delta_cvar"],
         "route_min_success": route_loop["min_success"],
@@ -163,6 +168,10 @@ def _f(v: Any) -> str:
     return "—" if v is None else f"{v:.2f}"
 
 
+def _pct(v: Any) -> str:
+    return "—" if v is None else f"{100 * v:+.0f} %"
+
+
 def _rho_cell(e: Mapping[str, Any]) -> str:
     """ρ of the seed-averaged curve [its CI over queries]; with several seeds, each seed's ρ and the mean."""
     ci = e.get("path_cvar_rho_ci")
@@ -192,7 +201,7 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
     lines += [
         "",
         "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
-        "route queries: Spearman(Δ, steps) · fixed plan | fixed-plan ρ | IvI ΔC |",
+        "route queries: Spearman(Δ, steps) (steps Δ = 0 → 1) · fixed plan | fixed-plan ρ | IvI ΔC |",
         "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
     for map_name, methods in table.items():
@@ -202,7 +211,8 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
                     lines.append(
                         f"| {map_name} | {name} | {tracker} | {layer} | {_f(r['spearman_delta_cvar'])} | "
                         f"{_f(r['min_success'])} | {_f(r['spearman_delta_steps'])} | "
-                        f"{_f(r.get('route_spearman_delta_steps'))} · "
+                        f"{_f(r.get('route_spearman_delta_steps'))} "
+                        f"({_pct(r.get('route_steps_change_frac'))}) · "
                         f"{_f(r.get('route_control_fixed_plan_steps_rho'))} | "
                         f"{_f(r['control_fixed_plan_rho'])} | {_f(r['control_ivi_delta_c'])} |"
                     )
