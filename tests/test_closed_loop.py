@@ -296,3 +296,12 @@ def test_route_queries_report_steps_falling_with_delta_and_a_flat_fixed_plan(roo
     assert entry["route_spearman_delta_steps"] == pytest.approx(-1.0)
     assert entry["route_steps_change_frac"] == pytest.approx(steps[-1] / steps[0] - 1)  # < 0: above
     assert entry["route_control_fixed_plan_steps_rho"] == 0.0 and entry["executed_route_change_frac"] == 1.0
+    assert entry["steps_change_frac"] is None  # one evaluation query: no steps trend over queries that arrive
+
+
+def test_steps_change_reads_the_ends_of_the_curve_not_its_ranks():
+    from momo_rl.evaluation.behaviour import steps_change_frac
+
+    assert steps_change_frac({"0": 167.0, "0.5": 170.0, "1": 163.0}) == pytest.approx(-4 / 167)
+    assert steps_change_frac({"1": 86.0, "0": 142.0, "0.5": 152.0}) == pytest.approx(86 / 142 - 1)
+    assert steps_change_frac({"0": 0.0, "1": 5.0}) is None and steps_change_frac(None) is None

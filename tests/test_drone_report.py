@@ -103,7 +103,8 @@ def test_behaviour_rows_have_point_schema_and_null_routes():
         assert all(s["safe_route_frac"] is None for s in row["seeds"])
     assert table["momo"]["path_cvar_rho"] == 0.9 and len(table["momo"]["seeds"]) == 2
     assert set(table["momo"]["closed_loop"]["geometric"]) == set(LAYERS)
-    assert set(table["momo"]["closed_loop"]["geometric"]["geometry_detour"]) == set(CLOSED_LOOP_KEYS)
+    assert set(table["momo"]["closed_loop"]["geometric"]["geometry_detour"]) == {*CLOSED_LOOP_KEYS,
+                                                                                 "steps_change_frac"}
     assert table["ivi_sa"]["closed_loop"] == {}
     # an evaluation from before both collision shares were stored: legs from the per-Δ record
     assert table["ivi_sa"]["leg_collision_frac"] == pytest.approx(0.03)

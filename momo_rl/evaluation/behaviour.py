@@ -48,6 +48,9 @@ def closed_loop_entry(closed: Mapping[str, Any] | None, method: str) -> dict[str
         out[tracker] = {}
         for layer, row in per_layer.items():
             out[tracker][layer] = {k: row.get(k) for k in CLOSED_LOOP_KEYS}
+            reached = (row.get("steps_to_goal_reached") or {}).get("by_delta")
+            out[tracker][layer]["steps_change_frac"] = steps_change_frac(
+                {d: v["mean"] for d, v in reached.items()} if reached else None)
             if row.get("routes"):
                 routes = row["routes"]
                 out[tracker][layer]["executed_safe_route_frac"] = routes["safe_route_frac"]
@@ -63,18 +66,27 @@ def route_closed_loop_entry(route_loop: Mapping[str, Any] | None) -> dict[str, A
     (empty for evaluations made before the route rollouts' steps were stored)."""
     if not route_loop:
         return {}
-    steps = {float(d): v for d, v in route_loop["steps_by_delta"].items()}
-    first, last = steps[min(steps)], steps[max(steps)]
     return {
-        # Spearman ranks the whole curve (a route that flips back at mid Δ weakens it); the change from
-        # the lowest to the highest Δ says how much shorter the risky end's rollouts are
-        "route_steps_change_frac": (last - first) / first if first > 0 else None,
+        "route_steps_change_frac": steps_change_frac(route_loop["steps_by_delta"]),
         "route_spearman_delta_steps": route_loop["spearman_delta_steps"],
         "route_spearman_delta_cvar": route_loop["spearman_delta_cvar"],
         "route_min_success": route_loop["min_success"],
         "route_steps_by_delta": route_loop["steps_by_delta"],
         "route_control_fixed_plan_steps_rho": route_loop["control_fixed_plan_steps_rho"],
     }
+
+
+def steps_change_frac(steps_by_delta: Mapping[str, float] | None) -> float | None:
+    """Relative change of mean steps to goal from the lowest to the highest Δ ({Δ key: mean}).
+
+    Spearman(Δ, steps) ranks the whole curve: it can reach −0.8 on a curve that moves by 2 % (a few
+    queries) and stay near 0 on one that halves at high Δ after a mid-Δ bump; this says how much shorter
+    the risky end's rollouts are, and is 0 for a plan that does not change."""
+    if not steps_by_delta:
+        return None
+    steps = {float(d): v for d, v in steps_by_delta.items()}
+    first, last = steps[min(steps)], steps[max(steps)]
+    return (last - first) / first if first > 0 else None
 
 
 def collision_fractions(m: Mapping[str, Any]) -> dict[str, Any]:
@@ -200,7 +212,8 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
             )
     lines += [
         "",
-        "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | Spearman(Δ, steps) | "
+        "| map | method | tracker | layer | Spearman(Δ, CVaR) | min success | "
+        "Spearman(Δ, steps) (steps Δ = 0 → 1) | "
         "route queries: Spearman(Δ, steps) (steps Δ = 0 → 1) · fixed plan | fixed-plan ρ | IvI ΔC |",
         "|---|---|---|---|---:|---:|---:|---:|---:|---:|",
     ]
@@ -210,7 +223,8 @@ def behaviour_markdown(table: Mapping[str, Mapping[str, Any]]) -> str:
                 for layer, r in per_layer.items():
                     lines.append(
                         f"| {map_name} | {name} | {tracker} | {layer} | {_f(r['spearman_delta_cvar'])} | "
-                        f"{_f(r['min_success'])} | {_f(r['spearman_delta_steps'])} | "
+                        f"{_f(r['min_success'])} | {_f(r['spearman_delta_steps'])} "
+                        f"({_pct(r.get('steps_change_frac'))}) | "
                         f"{_f(r.get('route_spearman_delta_steps'))} "
                         f"({_pct(r.get('route_steps_change_frac'))}) · "
                         f"{_f(r.get('route_control_fixed_plan_steps_rho'))} | "
