@@ -277,10 +277,20 @@ def summarize(metrics: dict[str, Any], method: str = "momo") -> dict[str, Any]:
                 "success_by_delta": {k: v["rate"] for k, v in s["success_by_delta"].items()},
                 **{k: s.get(k) for k in ("spearman_delta_cvar", "spearman_delta_steps", "min_success",
                                          "control_fixed_plan_rho")},
+                **_flown_routes(s.get("routes")),
             }
             for tracker, per_layer in closed.items() for layer, s in per_layer.items()
         }
     return out
+
+
+def _flown_routes(routes: dict[str, Any] | None) -> dict[str, Any]:
+    """The route queries as flown: safe share and mean steps per Δ, Spearman(Δ, steps) over them."""
+    loop = (routes or {}).get("closed_loop")
+    if not loop:
+        return {}
+    return {"route_safe_by_delta": routes["safe_route_frac"], "route_steps_by_delta": loop["steps_by_delta"],
+            "route_spearman_delta_steps": loop["spearman_delta_steps"]}
 
 
 def _f(x: float | None) -> str:
@@ -310,6 +320,11 @@ def format_summary(summary: dict[str, Any]) -> str:
         per_delta = (f"{k}: {_f(c)}/{_f(s['success_by_delta'].get(k))}"
                      for k, c in s["realized_cvar_by_delta"].items())
         lines.append("  Δ: realised CVaR / success  " + "  ".join(per_delta))
+        if s.get("route_steps_by_delta"):
+            safe = s["route_safe_by_delta"]
+            flown = (f"{k}: {safe[k]:.0%}/{v:.0f}" for k, v in s["route_steps_by_delta"].items())
+            lines.append(f"  route queries flown, Δ: safe route / steps  {'  '.join(flown)}  "
+                         f"(Spearman(Δ, steps)={_f(s['route_spearman_delta_steps'])})")
     return "\n".join(lines)
 
 

@@ -62,6 +62,7 @@ def check_outputs(demo: dict) -> None:
         assert set(row["realized_cvar_by_delta"]) == {"0", "0.5", "1"}
         assert all(0.0 <= r <= 1.0 for r in row["success_by_delta"].values())
         assert row["control_fixed_plan_rho"] == 0.0  # Δ-agnostic layers: the fixed plan stays flat
+        assert set(row["route_steps_by_delta"]) == set(row["route_safe_by_delta"]) == {"0", "0.5", "1"}
     assert summary["timings"]["total_s"] > 0
 
 
