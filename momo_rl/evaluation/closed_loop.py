@@ -236,6 +236,7 @@ class _Runner:
             "spearman_delta_steps": main["spearman_delta_steps"],
             "spearman_delta_cvar": main["spearman_delta_cvar"],
             "steps_by_delta": {d: v["mean"] for d, v in main[steps]["by_delta"].items()},
+            "steps_of": steps,  # the queries that reached the goal at every Δ, else all (failures censored)
             "realized_cvar_by_delta": {d: v["mean"] for d, v in main["realized_cvar"]["by_delta"].items()},
             "control_fixed_plan_steps_rho": fixed_plan_rho(control, self.deltas, metric=fixed_steps),
             "control_fixed_plan_rho": fixed_plan_rho(control, self.deltas),
